@@ -38,23 +38,20 @@ def linear_weights(n_in: int, n_out: int, antialias: bool = True) -> np.ndarray:
             k = np.maximum(0.0, 1.0 - np.abs(j + 0.5 - centre) / c)
             w[i, j0:j1] = k / k.sum()
         return w
-    for i in range(n_out):
-        src = max(c * (i + 0.5) - 0.5, 0.0)
-        j0 = min(int(math.floor(src)), n_in - 1)
-        j1 = min(j0 + 1, n_in - 1)
-        lam = src - j0
-        w[i, j0] += 1.0 - lam
-        w[i, j1] += lam
-    return w
+    return _two_tap_weights([max(c * (i + 0.5) - 0.5, 0.0) for i in range(n_out)], n_in)
 
 
 @functools.lru_cache(maxsize=256)
 def align_corners_weights(n_in: int, n_out: int) -> np.ndarray:
     """(n_out, n_in) bilinear weights with align_corners=True (REFERENCE 3.3)."""
-    w = np.zeros((n_out, n_in), np.float64)
     scale = (n_in - 1) / (n_out - 1) if n_out > 1 else 0.0
-    for i in range(n_out):
-        src = i * scale
+    return _two_tap_weights([i * scale for i in range(n_out)], n_in)
+
+
+def _two_tap_weights(sources: list[float], n_in: int) -> np.ndarray:
+    """Linear interpolation rows at non-negative source positions, clamped at the last input."""
+    w = np.zeros((len(sources), n_in), np.float64)
+    for i, src in enumerate(sources):
         j0 = min(int(math.floor(src)), n_in - 1)
         j1 = min(j0 + 1, n_in - 1)
         lam = src - j0
