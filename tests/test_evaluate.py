@@ -51,7 +51,8 @@ def test_evaluate_cli_on_training_checkpoint(tmp_path, tiny_a):
         timeout=600,
     )
     assert r.returncode == 0, r.stderr[-3000:]
-    assert "F_A" in r.stdout and "synthetic_" in r.stdout  # the table
+    table_row = next(line for line in r.stdout.splitlines() if line.startswith("synthetic_"))
+    assert "F_A" in r.stdout and table_row.split()[0] == "synthetic_indoor"  # full name
     report = json.loads((out / "metrics.json").read_text())
     agg = report["datasets"]["synthetic_indoor"]
     assert agg["num_images"] == 3 and len(report["per_image"]["synthetic_indoor"]) == 3

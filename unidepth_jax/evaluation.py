@@ -89,10 +89,11 @@ def evaluate_source(
 
 def format_table(results: Mapping[str, Mapping[str, float]]) -> str:
     """A plain-text table: one row per dataset, the paper's columns."""
-    head = ["dataset"] + [TABLE_NAMES.get(k, k) for k in TABLE_KEYS]
-    lines = ["  ".join(f"{h:>10s}" for h in head)]
+    width = max([len("dataset"), *map(len, results)])
+    head = [TABLE_NAMES.get(k, k) for k in TABLE_KEYS]
+    lines = ["  ".join([f"{'dataset':<{width}s}", *(f"{h:>10s}" for h in head)])]
     for name, r in results.items():
-        cells = [f"{name[:10]:>10s}"]
+        cells = [f"{name:<{width}s}"]
         for k in TABLE_KEYS:
             v = r.get(k, float("nan"))
             cells.append(f"{v:10.4f}" if k not in ("silog",) else f"{v:10.3f}")
