@@ -327,6 +327,18 @@ def test_bad_mapping_entry_and_other_usage_errors(tmp_path, capsys):
     assert cli.main(["--help"]) == 0
 
 
+def test_default_batch_is_one_on_cpu(tmp_path):
+    """Without --batch, CPU runs unbatched (batching is slower per image there)."""
+    for i in range(2):
+        cv2.imwrite(str(tmp_path / f"{i}.png"), scene(20, 30, i))
+    out = tmp_path / "o"
+    argv = ["predict", str(tmp_path / "*.png"), "--ckpt", str(fixture_path("tiny_a")),
+            "--out", str(out), "--no-ply", "--no-progress"]  # fmt: skip
+    assert cli.main(argv) == 0
+    s = json.loads((out / "predict_summary.json").read_text())
+    assert s["written"] == 2 and s["device_shapes"] == ["1x56x70x3 float32"]
+
+
 def test_expand_inputs_and_unique_names(tmp_path):
     (tmp_path / "d" / "sub").mkdir(parents=True)
     for p in ("d/a.png", "d/b.JPG", "d/c.txt", "d/sub/a.png", "e.png"):

@@ -63,7 +63,13 @@ def add_predict_args(p: argparse.ArgumentParser) -> None:
         help="fx,fy,cx,cy in pixels of the original image, or a 3x3 .npy/.txt/.json, or a "
         ".json mapping image names to K (images not in it use the predicted camera)",
     )
-    p.add_argument("--batch", type=_positive, default=4, help="images per device call")
+    p.add_argument(
+        "--batch",
+        type=_positive,
+        default=None,
+        help="images per device call (default: 1 on CPU, where batching is slower per image; "
+        "4 on GPU/TPU)",
+    )
     p.add_argument(
         "--exact",
         action="store_true",
@@ -91,6 +97,10 @@ def run_predict(a: argparse.Namespace) -> int:
     if not files:
         raise UsageError(f"no input files found in {' '.join(missing) or a.inputs}")
     model = _load_model(a.ckpt)
+    if a.batch is None:
+        import jax
+
+        a.batch = 1 if jax.default_backend() == "cpu" else 4
     summary = predict.predict_files(
         a.inputs,
         model,
