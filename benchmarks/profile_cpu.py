@@ -38,12 +38,12 @@ import numpy as np  # noqa: E402
 from unidepth_jax.config import ModelConfig  # noqa: E402
 from unidepth_jax.models.unidepth import UniDepthNet, random_params  # noqa: E402
 
-_FORWARD = re.compile(r"^.*?UniDepthNet\._forward/")
+_FORWARD = re.compile(r"^.*?UniDepthNet/")
 _INDEX = re.compile(r"_\d+(?=/|$)")
 
 
 def module_of(op_name: str, depth: int) -> str:
-    """'jit(f)/UniDepthNet/UniDepthNet._forward/pixel_encoder/blocks_3/attn/...' ->
+    """'jit(f)/UniDepthNet/pixel_encoder/blocks_3/attn/...' ->
     'pixel_encoder/blocks_*/attn' (first `depth` components, indices folded)."""
     path = _FORWARD.sub("", op_name)
     parts = [p for p in path.split("/") if not p.startswith(("jit(", "while", "body", "closed"))]

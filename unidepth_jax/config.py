@@ -88,6 +88,13 @@ class ModelConfig:
     # Matmul/conv operand precision: "float32" (parity) or "bfloat16" (bf16 operands, float32
     # accumulation and activations: ~5x faster matmuls on AMX CPUs, the norm on GPU/TPU).
     matmul_dtype: str = "float32"
+    # Which kernels compute each op: "auto" picks by the JAX backend at trace time ("cpu",
+    # "gpu" or "tpu"); naming a family forces it (all compute the same function; the table is
+    # unidepth_jax/models/layers.py KERNEL_FAMILIES).
+    kernels: str = "auto"
+    # Rematerialisation in the backward pass (training memory): "none", "attention",
+    # "blocks_save_dots" or "blocks" (see layers.REMAT_CHOICES). Inference is unaffected.
+    remat: str = "none"
     # Official detaches on the camera path: class tokens into the camera head and rays into
     # the depth head (REFERENCE 6.5, 6.6). False = the "no stop-gradient" ablation.
     camera_stop_gradient: bool = True
@@ -268,6 +275,11 @@ class ModelConfig:
             raise ValueError(
                 f"matmul_dtype must be 'float32' or 'bfloat16', got {self.matmul_dtype!r}"
             )
+        if self.kernels not in ("auto", "cpu", "gpu", "tpu"):
+            raise ValueError(f"kernels must be 'auto', 'cpu', 'gpu' or 'tpu', got {self.kernels!r}")
+        remats = ("none", "attention", "blocks_save_dots", "blocks")
+        if self.remat not in remats:
+            raise ValueError(f"remat must be one of {remats}, got {self.remat!r}")
         h, w = self.image_shape
         if e.kind == "vit" and (h % e.patch_size or w % e.patch_size):
             raise ValueError(

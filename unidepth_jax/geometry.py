@@ -86,39 +86,100 @@ def torch_bicubic_weights(n_in: int, n_out: int, scale_factor: float) -> np.ndar
     return w
 
 
-def apply_separable(x: jax.Array, wh: np.ndarray, ww: np.ndarray) -> jax.Array:
-    """Resample the two spatial axes of NHWC `x` with (h_out, H) and (w_out, W) matrices."""
+@functools.lru_cache(maxsize=256)
+def _band(w_key: bytes, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    w = np.frombuffer(w_key, np.float64).reshape(shape)
+    n_out, n_in = shape
+    nz = w != 0
+    first = nz.argmax(axis=1)
+    last = n_in - 1 - nz[:, ::-1].argmax(axis=1)
+    taps = int((last - first).max()) + 1
+    idx = np.minimum(first[:, None] + np.arange(taps), n_in - 1)
+    band = np.take_along_axis(w, idx, axis=1)
+    # Taps clipped at the border repeat the last index: their weight is counted once.
+    band = np.where(first[:, None] + np.arange(taps) <= last[:, None], band, 0.0)
+    return idx.astype(np.int32), band
+
+
+def band_of(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(n_out, n_in) weights -> (n_out, K) input indices and weights of each row's non-zero
+    run of taps (K = the widest run; narrower rows padded with zero weights)."""
+    w = np.ascontiguousarray(w, np.float64)
+    return _band(w.tobytes(), w.shape)
+
+
+def _apply_banded(x: jax.Array, w: np.ndarray, axis: int) -> jax.Array:
+    idx, band = band_of(w)
+    shape = [1] * x.ndim
+    shape[axis] = idx.shape[0]
+    out = None
+    for t in range(idx.shape[1]):
+        term = jnp.take(x, idx[:, t], axis=axis) * jnp.asarray(band[:, t].reshape(shape), x.dtype)
+        out = term if out is None else out + term
+    return out
+
+
+def _apply_dense(x: jax.Array, w: np.ndarray, axis: int) -> jax.Array:
+    spec = "ph,bhwc->bpwc" if axis == 1 else "qw,bpwc->bpqc"
+    return jnp.einsum(spec, jnp.asarray(w, x.dtype), x, precision="highest")
+
+
+def apply_separable(
+    x: jax.Array, wh: np.ndarray, ww: np.ndarray, banded: bool = False
+) -> jax.Array:
+    """Resample the two spatial axes of NHWC `x` with (h_out, H) and (w_out, W) matrices.
+
+    `banded=True` computes each output from only its row's non-zero taps (gathers and
+    multiply-adds: 2-20 taps instead of H or W); otherwise dense contractions (the form for
+    matrix units, e.g. TPU). Same weights either way; identity axes are skipped.
+    """
     dtype = x.dtype if jnp.issubdtype(x.dtype, jnp.floating) else jnp.float32
-    wh = jnp.asarray(wh, dtype)
-    ww = jnp.asarray(ww, dtype)
-    x = jnp.einsum("ph,bhwc->bpwc", wh, x.astype(dtype), precision="highest")
-    return jnp.einsum("qw,bpwc->bpqc", ww, x, precision="highest")
+    x = x.astype(dtype)
+    for axis, w in ((1, wh), (2, ww)):
+        if w.shape[0] == w.shape[1] and np.array_equal(w, np.eye(w.shape[0])):
+            continue
+        if banded and band_of(w)[0].shape[1] < w.shape[1]:
+            x = _apply_banded(x, w, axis)
+        else:
+            x = _apply_dense(x, w, axis)
+    return x
 
 
-def resize_bilinear(x: jax.Array, size: tuple[int, int], antialias: bool = True) -> jax.Array:
+def resize_bilinear(
+    x: jax.Array, size: tuple[int, int], antialias: bool = True, banded: bool = False
+) -> jax.Array:
     """PyTorch `interpolate(bilinear, align_corners=False[, antialias])` on NHWC `x`."""
     h, w = x.shape[1:3]
     if (h, w) == tuple(size):
         return x
     return apply_separable(
-        x, linear_weights(h, size[0], antialias), linear_weights(w, size[1], antialias)
+        x,
+        linear_weights(h, size[0], antialias),
+        linear_weights(w, size[1], antialias),
+        banded=banded,
     )
 
 
-def upsample2x_align_corners(x: jax.Array) -> jax.Array:
+def upsample2x_align_corners(x: jax.Array, banded: bool = False) -> jax.Array:
     """PyTorch `UpsamplingBilinear2d(scale_factor=2)` (align_corners=True) on NHWC `x`."""
     h, w = x.shape[1:3]
-    return apply_separable(x, align_corners_weights(h, 2 * h), align_corners_weights(w, 2 * w))
+    return apply_separable(
+        x, align_corners_weights(h, 2 * h), align_corners_weights(w, 2 * w), banded=banded
+    )
 
 
 def flat_resize(
-    tokens: jax.Array, old: tuple[int, int], new: tuple[int, int], antialias: bool = True
+    tokens: jax.Array,
+    old: tuple[int, int],
+    new: tuple[int, int],
+    antialias: bool = True,
+    banded: bool = False,
 ) -> jax.Array:
     """Resize row-major token sequences (B, h*w, C) from grid `old` to grid `new`."""
     if tuple(old) == tuple(new):
         return tokens
     b, _, c = tokens.shape
-    x = resize_bilinear(tokens.reshape(b, old[0], old[1], c), new, antialias)
+    x = resize_bilinear(tokens.reshape(b, old[0], old[1], c), new, antialias, banded)
     return x.reshape(b, new[0] * new[1], c)
 
 

@@ -21,6 +21,7 @@ import numpy as np
 
 from unidepth_jax import geometry
 from unidepth_jax.config import ModelConfig
+from unidepth_jax.models.layers import policy_for
 from unidepth_jax.models.unidepth import UniDepthNet
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
@@ -92,10 +93,12 @@ def normalize_image(rgb: jax.Array) -> jax.Array:
     return jnp.where(in_unit, (x - IMAGENET_MEAN) / IMAGENET_STD, x)
 
 
-def preprocess(rgb: jax.Array, net_hw: tuple[int, int]) -> tuple[jax.Array, Letterbox]:
+def preprocess(
+    rgb: jax.Array, net_hw: tuple[int, int], banded: bool = False
+) -> tuple[jax.Array, Letterbox]:
     """(B, H0, W0, 3) -> normalised, resized and zero-padded (B, H, W, 3) network input."""
     box = Letterbox.fit(rgb.shape[1:3], net_hw)
-    x = geometry.resize_bilinear(normalize_image(rgb), box.resized, antialias=True)
+    x = geometry.resize_bilinear(normalize_image(rgb), box.resized, True, banded)
     # The pad value is 0 in normalised space, i.e. the ImageNet mean colour.
     x = jnp.pad(x, ((0, 0), (box.pad_top, box.pad_bottom), (box.pad_left, box.pad_right), (0, 0)))
     return x, box
@@ -106,7 +109,8 @@ def infer_core(
 ) -> dict[str, jax.Array]:
     """Un-jitted inference for one static input shape; see `build_infer_fn`."""
     h0, w0 = rgb.shape[1:3]
-    x, box = preprocess(rgb, cfg.image_shape)
+    banded = policy_for(cfg).banded
+    x, box = preprocess(rgb, cfg.image_shape, banded)
     rays_gt = None
     if intrinsics is not None:
         K_net_gt = box.to_network(intrinsics.astype(jnp.float32))
@@ -114,7 +118,7 @@ def infer_core(
     out = UniDepthNet(cfg).apply({"params": params}, x, rays=rays_gt)
     h, w = cfg.image_shape
     depth = out["depth"][:, box.pad_top : h - box.pad_bottom, box.pad_left : w - box.pad_right]
-    depth = geometry.resize_bilinear(depth[..., None], (h0, w0), antialias=True)[..., 0]
+    depth = geometry.resize_bilinear(depth[..., None], (h0, w0), True, banded)[..., 0]
     K_pred = box.to_input(out["intrinsics"])
     if intrinsics is None:
         K_used = K_pred

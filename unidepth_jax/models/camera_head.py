@@ -6,7 +6,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from unidepth_jax.models.layers import AttentionBlock, Dense, LayerNorm, Mlp, gelu
+from unidepth_jax.models.layers import AttentionBlock, LayerNorm, Mlp, Policy, gelu
 
 
 class CameraHead(nn.Module):
@@ -21,22 +21,26 @@ class CameraHead(nn.Module):
     num_heads: int
     expansion: int = 4
     depth: int = 2
+    policy: Policy = Policy()
 
     @nn.compact
     def __call__(self, features: jax.Array, tokens: jax.Array, pos: jax.Array) -> jax.Array:
-        d = self.hidden_dim
+        d, policy = self.hidden_dim, self.policy
         t = LayerNorm(epsilon=1e-5, name="cls_project_0")(tokens)
-        t = gelu(Dense(d // 2, name="cls_project_1")(t))
-        t = Dense(d, name="cls_project_3")(t)
-        s = Mlp(2, name="in_features")(features + pos)
+        t = gelu(policy.dense(d // 2, name="cls_project_1")(t))
+        t = policy.dense(d, name="cls_project_3")(t)
+        s = Mlp(2, policy=policy, name="in_features")(features + pos)
         # The camera tokens are part of their own cross-attention context.
         ctx = jnp.concatenate([s, t], axis=1)
         q_pos = self.param("latents_pos", nn.initializers.normal(1.0), (1, 4, d))
         q_pos = jnp.broadcast_to(q_pos, t.shape)
-        t = AttentionBlock(1, self.expansion, name="aggregate")(t, context=ctx, pos=q_pos)
+        block = policy.remat_module(AttentionBlock)
+        t = block(1, self.expansion, policy=policy, name="aggregate")(t, ctx, q_pos)
         for i in range(self.depth):
-            t = AttentionBlock(self.num_heads, self.expansion, name=f"layers_{i}")(t, pos=q_pos)
-        return Mlp(2, out_dim=1, name="out")(t)[..., 0]
+            t = block(self.num_heads, self.expansion, policy=policy, name=f"layers_{i}")(
+                t, None, q_pos
+            )
+        return Mlp(2, out_dim=1, policy=policy, name="out")(t)[..., 0]
 
 
 def intrinsics_from_raw(raw: jax.Array, hw: tuple[int, int]) -> jax.Array:

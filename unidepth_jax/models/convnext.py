@@ -12,7 +12,7 @@ import flax.linen as nn
 import jax
 
 from unidepth_jax.config import EncoderConfig
-from unidepth_jax.models.layers import FFN, Conv, DepthwiseConv, LayerNorm
+from unidepth_jax.models.layers import FFN, DepthwiseConv, LayerNorm, Policy
 
 _init = nn.initializers.truncated_normal(0.02)
 
@@ -20,12 +20,14 @@ _init = nn.initializers.truncated_normal(0.02)
 class ConvNeXtBlock(nn.Module):
     """Depthwise 7x7 -> LayerNorm(1e-6) -> MLP(4C) -> gamma -> residual, on NHWC maps."""
 
+    policy: Policy = Policy()
+
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         c = x.shape[-1]
-        y = DepthwiseConv(7, kernel_init=_init, name="conv_dw")(x)
+        y = DepthwiseConv(7, kernel_init=_init, policy=self.policy, name="conv_dw")(x)
         y = LayerNorm(epsilon=1e-6, name="norm")(y)
-        y = FFN(4 * c, kernel_init=_init, name="mlp")(y)
+        y = FFN(4 * c, kernel_init=_init, policy=self.policy, name="mlp")(y)
         gamma = self.param("gamma", nn.initializers.constant(1e-6), (c,))
         return x + gamma * y
 
@@ -36,12 +38,13 @@ class ConvNeXtStage(nn.Module):
     dim: int
     depth: int
     downsample: bool
+    policy: Policy = Policy()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> list[jax.Array]:
         if self.downsample:
             x = LayerNorm(epsilon=1e-6, name="downsample_0")(x)
-            x = Conv(
+            x = self.policy.conv(
                 self.dim,
                 (2, 2),
                 strides=(2, 2),
@@ -50,8 +53,9 @@ class ConvNeXtStage(nn.Module):
                 name="downsample_1",
             )(x)
         outs = []
+        block = self.policy.remat_module(ConvNeXtBlock)
         for b in range(self.depth):
-            x = ConvNeXtBlock(name=f"blocks_{b}")(x)
+            x = block(self.policy, name=f"blocks_{b}")(x)
             outs.append(x)
         return outs
 
@@ -60,17 +64,19 @@ class ConvNeXt(nn.Module):
     """ConvNeXt returning every block's map (NHWC) and its spatial mean as a "class token"."""
 
     cfg: EncoderConfig
+    policy: Policy = Policy()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> tuple[list[jax.Array], list[jax.Array]]:
-        cfg = self.cfg
-        x = Conv(
+        cfg, policy = self.cfg, self.policy
+        stem = policy.conv(
             cfg.dims[0], (4, 4), strides=(4, 4), padding="VALID", kernel_init=_init, name="stem_0"
-        )(x)
+        )
+        x = stem(x)
         x = LayerNorm(epsilon=1e-6, name="stem_1")(x)
         feats = []
         for s, (dim, depth) in enumerate(zip(cfg.dims, cfg.stage_depths)):
-            outs = ConvNeXtStage(dim, depth, downsample=s > 0, name=f"stages_{s}")(x)
+            outs = ConvNeXtStage(dim, depth, s > 0, policy, name=f"stages_{s}")(x)
             feats.extend(outs)
             x = outs[-1]
         return feats, [f.mean(axis=(1, 2)) for f in feats]

@@ -10,7 +10,7 @@ from unidepth_jax import geometry
 from unidepth_jax.config import ModelConfig
 from unidepth_jax.models.camera_head import CameraHead, intrinsics_from_raw
 from unidepth_jax.models.depth_head import DepthHead
-from unidepth_jax.models.layers import Dense, LayerNorm, ListAdapter, gelu
+from unidepth_jax.models.layers import LayerNorm, ListAdapter, Policy, gelu
 
 
 def level_ranges(output_idx: tuple[int, ...]) -> list[tuple[int, int]]:
@@ -34,6 +34,7 @@ class Decoder(nn.Module):
     """
 
     cfg: ModelConfig
+    policy: Policy = Policy()
 
     @nn.compact
     def __call__(
@@ -43,7 +44,7 @@ class Decoder(nn.Module):
         hw: tuple[int, int],
         rays: jax.Array | None = None,
     ) -> dict[str, jax.Array]:
-        cfg = self.cfg.decoder
+        cfg, policy = self.cfg.decoder, self.policy
         d = cfg.hidden_dim
         b = feats[0].shape[0]
         ranges = level_ranges(self.cfg.encoder.output_idx)
@@ -60,32 +61,32 @@ class Decoder(nn.Module):
         grid = common_grid(shapes)
         n = grid[0] * grid[1]
         flat = [
-            geometry.flat_resize(x.reshape(b, -1, x.shape[-1]), s, grid, antialias=True)
+            geometry.flat_resize(x.reshape(b, -1, x.shape[-1]), s, grid, True, policy.banded)
             for x, s in zip(levels, shapes)
         ]
-        features = ListAdapter(d, name="input_adapter")(flat)
+        features = ListAdapter(d, policy, name="input_adapter")(flat)
 
         # Camera prompts: class tokens of the last four blocks, last block first, detached.
         sg = jax.lax.stop_gradient if self.cfg.camera_stop_gradient else (lambda t: t)
         toks = [sg(cls[len(cls) - 1 - j]) for j in range(len(ranges))]
-        toks = jnp.stack(ListAdapter(d, name="token_adapter")(toks), axis=1)
+        toks = jnp.stack(ListAdapter(d, policy, name="token_adapter")(toks), axis=1)
 
         lvl_emb = self.param("level_embeds", nn.initializers.normal(1.0), (len(ranges), d))
-        lvl_emb = Dense(d, name="level_embed_layer_0")(lvl_emb)
-        lvl_emb = Dense(d, name="level_embed_layer_2")(gelu(lvl_emb))
+        lvl_emb = policy.dense(d, name="level_embed_layer_0")(lvl_emb)
+        lvl_emb = policy.dense(d, name="level_embed_layer_2")(gelu(lvl_emb))
         lvl_emb = LayerNorm(epsilon=1e-5, name="level_embed_layer_3")(lvl_emb)
         lvl = jnp.broadcast_to(jnp.repeat(lvl_emb, n, axis=0)[None], (b, len(ranges) * n, d))
         pe = geometry.sine_position_encoding(grid[0], grid[1], d // 2).reshape(n, d)
         pos = jnp.broadcast_to(jnp.tile(jnp.asarray(pe), (len(ranges), 1))[None], lvl.shape)
 
-        raw = CameraHead(d, cfg.num_heads, cfg.expansion, name="camera_layer")(
+        raw = CameraHead(d, cfg.num_heads, cfg.expansion, policy=policy, name="camera_layer")(
             jnp.concatenate(features, axis=1), toks, pos + lvl
         )
         K = intrinsics_from_raw(raw, hw)
         rays_pred, angles_pred = geometry.generate_rays(K, hw)
         cond = rays_pred if rays is None else rays
         # Rays condition the depth head but receive no gradient from it (official detach).
-        depths, f16 = DepthHead(cfg, name="depth_layer")(features, sg(cond), pos, lvl, grid)
+        depths, f16 = DepthHead(cfg, policy, name="depth_layer")(features, sg(cond), pos, lvl, grid)
         return {
             "intrinsics": K,
             "camera_raw": raw,

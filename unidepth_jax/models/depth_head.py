@@ -8,17 +8,7 @@ import jax.numpy as jnp
 
 from unidepth_jax import geometry
 from unidepth_jax.config import DecoderConfig
-from unidepth_jax.models.layers import (
-    AttentionBlock,
-    Conv,
-    ConvUpsample,
-    Dense,
-    HeadMixingBlock,
-    LayerNorm,
-    Mlp,
-    dense_init,
-    gelu,
-)
+from unidepth_jax.models.layers import AttentionBlock, ConvUpsample, LayerNorm, Mlp, Policy, gelu
 
 
 class SHEmbedding(nn.Module):
@@ -31,13 +21,14 @@ class SHEmbedding(nn.Module):
     out_dim: int
     degree: int = 8
     expansion: int = 4
+    policy: Policy = Policy()
 
     @nn.compact
     def __call__(self, rays: jax.Array) -> jax.Array:
         sh = geometry.spherical_harmonics(rays, self.degree)
         x = LayerNorm(epsilon=1e-5, name="norm")(sh)
-        x = gelu(Dense(int(sh.shape[-1] * self.expansion), name="proj1")(x))
-        return Dense(self.out_dim, name="proj2")(x)
+        x = gelu(self.policy.dense(int(sh.shape[-1] * self.expansion), name="proj1")(x))
+        return self.policy.dense(self.out_dim, name="proj2")(x)
 
 
 class DepthHead(nn.Module):
@@ -49,6 +40,7 @@ class DepthHead(nn.Module):
     """
 
     cfg: DecoderConfig
+    policy: Policy = Policy()
 
     @nn.compact
     def __call__(
@@ -59,42 +51,43 @@ class DepthHead(nn.Module):
         lvl: jax.Array,
         grid: tuple[int, int],
     ) -> tuple[list[jax.Array], jax.Array]:
-        cfg = self.cfg
+        cfg, policy = self.cfg, self.policy
         d, heads, e = cfg.hidden_dim, cfg.num_heads, cfg.expansion
         h, w = grid
         b = rays.shape[0]
         emb = []
         for s, name in ((1, "project_rays16"), (2, "project_rays8"), (4, "project_rays4")):
-            r = geometry.normalize(geometry.resize_bilinear(rays, (s * h, s * w), antialias=True))
-            emb.append(SHEmbedding(d // s, expansion=e, name=name)(r.reshape(b, -1, 3)))
+            r = geometry.resize_bilinear(rays, (s * h, s * w), antialias=True, banded=policy.banded)
+            r = geometry.normalize(r)
+            she = SHEmbedding(d // s, expansion=e, policy=policy, name=name)
+            emb.append(she(r.reshape(b, -1, 3)))
         e16, e8, e4 = emb
 
-        z = Dense(d, name="features_channel_cat")(jnp.concatenate(features, axis=-1))
-        z = Mlp(2, name="to_latents")(z)
+        z = policy.dense(d, name="features_channel_cat")(jnp.concatenate(features, axis=-1))
+        z = Mlp(2, policy=policy, name="to_latents")(z)
         ctx = jnp.concatenate(features, axis=1)
-        z = AttentionBlock(1, e, name="aggregate_16")(z, context=ctx, pos_ctx=pos + lvl)
-        z = AttentionBlock(1, e, name="prompt_camera")(z, context=e16)
+        block = policy.remat_module(AttentionBlock)
+        z = block(1, e, policy=policy, name="aggregate_16")(z, ctx, None, pos + lvl)
+        z = block(1, e, policy=policy, name="prompt_camera")(z, e16)
         for i in range(cfg.depths[0]):
-            z = AttentionBlock(heads, e, name=f"layers_16_{i}")(z, pos=e16)
+            z = block(heads, e, policy=policy, name=f"layers_16_{i}")(z, None, e16)
         f16 = z.reshape(b, h, w, d)
 
         outs = []
         y, e_cur, size, width = z, e16, (h, w), d
         for stage, (name, e_next) in enumerate((("8", e8), ("4", e4), ("2", None))):
-            up = ConvUpsample(e, eps=cfg.upsampler_ln_eps, name=f"up{name}")
+            up = ConvUpsample(e, eps=cfg.upsampler_ln_eps, policy=policy, name=f"up{name}")
             y = up((y + e_cur).reshape(b, size[0], size[1], width))
             size, width = (2 * size[0], 2 * size[1]), width // 2
             # The stage output is read before that stage's attention blocks.
-            outs.append(
-                Conv(
-                    1, (3, 3), padding=((1, 1), (1, 1)), kernel_init=dense_init, name=f"out{name}"
-                )(y)
-            )
+            out = policy.conv(1, (3, 3), padding=((1, 1), (1, 1)), name=f"out{name}")
+            outs.append(out(y))
             y = y.reshape(b, size[0] * size[1], width)
             if e_next is not None:
                 for i in range(cfg.depths[stage + 1]):
-                    blk = HeadMixingBlock(heads // 2 ** (stage + 1), e, name=f"layers_{name}_{i}")
-                    y = blk(y, pos=e_next)
+                    n = heads // 2 ** (stage + 1)
+                    blk = block(n, e, mixing="heads", policy=policy, name=f"layers_{name}_{i}")
+                    y = blk(y, None, e_next)
                 e_cur = e_next
         depths = [jnp.exp(jnp.clip(o, -10.0, 10.0)) for o in outs]
         return depths, f16

@@ -7,11 +7,9 @@ becomes a `_i` suffix (`convs.0` -> `convs_0`).
 
 from __future__ import annotations
 
-import contextlib
-import contextvars
+import dataclasses
 import functools
 import math
-from collections.abc import Iterator
 from typing import Any
 
 import flax.linen as nn
@@ -25,26 +23,102 @@ from unidepth_jax import geometry
 # timm's trunc_normal_ truncates at +-2 absolute, i.e. effectively untruncated for std 0.02.
 dense_init = nn.initializers.normal(0.02)
 
-# Matmul operand precision, set for one trace by UniDepthNet from ModelConfig.matmul_dtype
-# (so the static config alone decides it): "float32", or "bfloat16" = bf16 operands with
-# float32 accumulation and float32 activations everywhere else (fast on AMX / GPU / TPU).
-_MATMUL_DTYPE: contextvars.ContextVar[str] = contextvars.ContextVar("matmul", default="float32")
+# Kernel families (ModelConfig.kernels): which implementation each op uses on a backend.
+# Every family computes the same function; they differ only in speed and memory per backend
+# (all are tested against the fixtures on CPU, see tests/test_kernels.py).
+KERNEL_FAMILIES: dict[str, dict[str, str]] = {
+    # XLA:CPU: attention one head at a time (the logits of all heads at once are memory-bound
+    # there), depthwise conv as shifted multiply-adds (its grouped conv is ~20x slower), and
+    # resampling through the few non-zero taps of each row (dense matrices do ~100x the work).
+    "cpu": dict(attention="head_loop", depthwise="shifts", resample="banded"),
+    # GPU: cuDNN flash attention where it applies (bf16 operands, head_dim <= 128), else
+    # XLA's fused attention; cuDNN's grouped convolution.
+    "gpu": dict(attention="cudnn", depthwise="conv", resample="banded"),
+    # TPU: everything as dense contractions for the MXU; gathers are slow there.
+    "tpu": dict(attention="xla", depthwise="conv", resample="dense"),
+}
+KERNEL_CHOICES = ("auto", *KERNEL_FAMILIES)
+# Rematerialisation policies (ModelConfig.remat), least to most recomputation in the backward:
+# "attention" recomputes only the softmax attention (never stores a tokens x tokens matrix),
+# "blocks_save_dots" stores only the non-batched matmul outputs of each block, "blocks"
+# stores only block inputs (encoder blocks, decoder attention blocks, upsampler blocks).
+REMAT_CHOICES = ("none", "attention", "blocks_save_dots", "blocks")
 
 
-@contextlib.contextmanager
-def matmul_dtype(name: str) -> Iterator[None]:
-    """Use `name` ("float32" or "bfloat16") for matmul operands inside this block."""
-    if name not in ("float32", "bfloat16"):
-        raise ValueError(f"matmul_dtype must be 'float32' or 'bfloat16', got {name!r}")
-    token = _MATMUL_DTYPE.set(name)
-    try:
-        yield
-    finally:
-        _MATMUL_DTYPE.reset(token)
+@dataclasses.dataclass(frozen=True)
+class Policy:
+    """How one trace of the network computes: matmul precision, kernels and remat.
+
+    A hashable module attribute passed down explicitly (as Flax modules take `dtype`), built
+    from a ModelConfig by `policy_for`. `matmul_dtype="bfloat16"` means bf16 matmul/conv
+    operands with float32 accumulation; activations, norms and softmax stay float32.
+    """
+
+    matmul_dtype: str = "float32"
+    attention: str = "head_loop"
+    # "head_loop" runs heads one at a time only above this many logits per head.
+    head_loop_min_logits: int = 256 * 256
+    depthwise: str = "shifts"
+    resample: str = "banded"
+    remat: str = "none"
+
+    @property
+    def low_precision(self) -> bool:
+        """Whether matmul operands are bf16."""
+        return self.matmul_dtype == "bfloat16"
+
+    @property
+    def banded(self) -> bool:
+        """Whether resampling uses each row's non-zero taps instead of dense matrices."""
+        return self.resample == "banded"
+
+    def dense(self, features: int, **kwargs: Any) -> nn.Dense:
+        """nn.Dense with the decoder init and this policy's matmul precision."""
+        kwargs.setdefault("kernel_init", dense_init)
+        if self.low_precision:
+            kwargs["dot_general"] = _bf16_dot_general
+        return nn.Dense(features, **kwargs)
+
+    def conv(self, features: int, kernel_size: tuple[int, ...], **kwargs: Any) -> nn.Conv:
+        """nn.Conv with the decoder init and this policy's matmul precision."""
+        kwargs.setdefault("kernel_init", dense_init)
+        if self.low_precision:
+            kwargs["conv_general_dilated"] = _bf16_conv
+        return nn.Conv(features, kernel_size, **kwargs)
+
+    def einsum(self, spec: str, a: jax.Array, b: jax.Array) -> jax.Array:
+        """Two-operand einsum with this policy's matmul precision (float32 result)."""
+        if self.low_precision:
+            return jnp.einsum(
+                spec,
+                a.astype(jnp.bfloat16),
+                b.astype(jnp.bfloat16),
+                preferred_element_type=jnp.float32,
+            )
+        return jnp.einsum(spec, a, b)
+
+    def remat_module(self, cls: type[nn.Module]) -> type[nn.Module]:
+        """`cls` wrapped in nn.remat when the remat policy rematerialises whole blocks."""
+        if self.remat == "blocks":
+            return nn.remat(cls)
+        if self.remat == "blocks_save_dots":
+            return nn.remat(cls, policy=jax.checkpoint_policies.dots_with_no_batch_dims_saveable)
+        return cls
 
 
-def _low_precision() -> bool:
-    return _MATMUL_DTYPE.get() == "bfloat16"
+def policy_for(cfg: Any, backend: str | None = None) -> Policy:
+    """The Policy of a ModelConfig; `kernels="auto"` picks the family of `backend` (default:
+    the default JAX backend, read at trace time)."""
+    family = cfg.kernels
+    if family == "auto":
+        family = backend or jax.default_backend()
+        family = family if family in KERNEL_FAMILIES else "gpu" if family == "cuda" else "cpu"
+    if family not in KERNEL_FAMILIES:
+        raise ValueError(f"kernels must be one of {KERNEL_CHOICES}, got {cfg.kernels!r}")
+    kinds = dict(KERNEL_FAMILIES[family])
+    if kinds["attention"] == "cudnn" and cfg.matmul_dtype != "bfloat16":
+        kinds["attention"] = "xla"  # cuDNN's flash attention has no float32 kernel
+    return Policy(matmul_dtype=cfg.matmul_dtype, remat=cfg.remat, **kinds)
 
 
 def _bf16_dot_general(lhs, rhs, dims, precision=None, preferred_element_type=None):
@@ -63,31 +137,6 @@ def _bf16_conv(lhs, rhs, *args, **kwargs):
     return lax.conv_general_dilated(
         lhs.astype(jnp.bfloat16), rhs.astype(jnp.bfloat16), *args, **kwargs
     )
-
-
-def Dense(features: int, **kwargs: Any) -> nn.Dense:  # noqa: N802 (a module factory)
-    """nn.Dense with the decoder init and the current matmul precision."""
-    kwargs.setdefault("kernel_init", dense_init)
-    if _low_precision():
-        kwargs["dot_general"] = _bf16_dot_general
-    return nn.Dense(features, **kwargs)
-
-
-def Conv(features: int, kernel_size: tuple[int, ...], **kwargs: Any) -> nn.Conv:  # noqa: N802
-    """nn.Conv with the decoder init and the current matmul precision."""
-    kwargs.setdefault("kernel_init", dense_init)
-    if _low_precision():
-        kwargs["conv_general_dilated"] = _bf16_conv
-    return nn.Conv(features, kernel_size, **kwargs)
-
-
-def einsum(spec: str, a: jax.Array, b: jax.Array) -> jax.Array:
-    """Two-operand einsum with the current matmul precision (float32 result)."""
-    if _low_precision():
-        return jnp.einsum(
-            spec, a.astype(jnp.bfloat16), b.astype(jnp.bfloat16), preferred_element_type=jnp.float32
-        )
-    return jnp.einsum(spec, a, b)
 
 
 # Exact two-pass variance: DINOv2 residual streams carry large-magnitude channels.
@@ -116,24 +165,14 @@ class Mlp(nn.Module):
     expansion: float = 4.0
     out_dim: int | None = None
     eps: float = 1e-5
+    policy: Policy = Policy()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         d = x.shape[-1]
         x = LayerNorm(epsilon=self.eps, name="norm")(x)
-        x = gelu(Dense(int(d * self.expansion), name="proj1")(x))
-        return Dense(self.out_dim or d, name="proj2")(x)
-
-
-# Above this many logits per head, attention runs one head at a time (see below).
-_HEAD_LOOP_MIN_LOGITS = 256 * 256
-
-
-def _attend_one_head(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
-    """(B, Tq, d) x (B, Tk, d) -> (B, Tq, d); softmax normalisation applied to the output."""
-    logits = einsum("bqd,bkd->bqk", q, k)
-    e = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
-    return einsum("bqk,bkd->bqd", e, v) / jnp.sum(e, axis=-1, keepdims=True)
+        x = gelu(self.policy.dense(int(d * self.expansion), name="proj1")(x))
+        return self.policy.dense(self.out_dim or d, name="proj2")(x)
 
 
 class FFN(nn.Module):
@@ -141,31 +180,73 @@ class FFN(nn.Module):
 
     hidden: int
     kernel_init: Any = dense_init
+    policy: Policy = Policy()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         c = x.shape[-1]
-        x = gelu(Dense(self.hidden, kernel_init=self.kernel_init, name="fc1")(x))
-        return Dense(c, kernel_init=self.kernel_init, name="fc2")(x)
+        dense = functools.partial(self.policy.dense, kernel_init=self.kernel_init)
+        return dense(c, name="fc2")(gelu(dense(self.hidden, name="fc1")(x)))
 
 
-def softmax_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
-    """Exact attention over tokens; q (B, Tq, H, d), k/v (B, Tk, H, d) -> (B, Tq, H, d)."""
+def _attend_one_head(q: jax.Array, k: jax.Array, v: jax.Array, policy: Policy) -> jax.Array:
+    """(B, Tq, d) x (B, Tk, d) -> (B, Tq, d); softmax normalisation applied to the output."""
+    logits = policy.einsum("bqd,bkd->bqk", q, k)
+    e = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
+    return policy.einsum("bqk,bkd->bqd", e, v) / jnp.sum(e, axis=-1, keepdims=True)
+
+
+def _head_loop_attention(q: jax.Array, k: jax.Array, v: jax.Array, policy: Policy) -> jax.Array:
+    # The (B, H, Tq, Tk) logits of all heads at once are memory-bound on CPU (ViT-L at
+    # 462x616: 135 MB per layer); a loop over heads keeps each head's logits in cache and
+    # runs 2x faster. Normalising the (Tq, d) output instead of the (Tq, Tk) weights saves
+    # one more pass over the logits.
     scale = 1.0 / math.sqrt(q.shape[-1])
-    if q.shape[1] * k.shape[1] >= _HEAD_LOOP_MIN_LOGITS:
-        # The (B, H, Tq, Tk) logits of all heads at once are memory-bound on CPU (ViT-L at
-        # 462x616: 135 MB per layer); a loop over heads keeps each head's logits in cache
-        # and runs 2x faster. Normalising the (Tq, d) output instead of the (Tq, Tk) weights
-        # saves one more pass over the logits.
-        qh, kh, vh = (jnp.moveaxis(t, 2, 0) for t in (q * scale, k, v))
-        out = jax.lax.map(lambda a: _attend_one_head(*a), (qh, kh, vh))
-        return jnp.moveaxis(out, 0, 2)
-    logits = einsum("bqhd,bkhd->bhqk", q * scale, k)
-    weights = jax.nn.softmax(logits, axis=-1)
-    return einsum("bhqk,bkhd->bqhd", weights, v)
+    qh, kh, vh = (jnp.moveaxis(t, 2, 0) for t in (q * scale, k, v))
+    out = jax.lax.map(lambda a: _attend_one_head(*a, policy), (qh, kh, vh))
+    return jnp.moveaxis(out, 0, 2)
 
 
-def head_mixing_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+def _xla_attention(q: jax.Array, k: jax.Array, v: jax.Array, policy: Policy) -> jax.Array:
+    if policy.low_precision:
+        q, k, v = (t.astype(jnp.bfloat16) for t in (q, k, v))
+    return jax.nn.dot_product_attention(q, k, v, implementation="xla").astype(jnp.float32)
+
+
+def _cudnn_applies(q: jax.Array) -> bool:
+    # cuDNN flash attention: bf16/fp16 operands, head_dim a multiple of 8 up to 128.
+    d = q.shape[-1]
+    return d % 8 == 0 and d <= 128
+
+
+def softmax_attention(
+    q: jax.Array, k: jax.Array, v: jax.Array, policy: Policy = Policy()
+) -> jax.Array:
+    """Exact attention over tokens; q (B, Tq, H, d), k/v (B, Tk, H, d) -> (B, Tq, H, d)."""
+
+    def core(q, k, v):
+        kind = policy.attention
+        if kind == "head_loop":
+            if q.shape[1] * k.shape[1] >= policy.head_loop_min_logits:
+                return _head_loop_attention(q, k, v, policy)
+            kind = "xla"
+        if kind == "cudnn" and _cudnn_applies(q):
+            qb, kb, vb = (t.astype(jnp.bfloat16) for t in (q, k, v))
+            out = jax.nn.dot_product_attention(qb, kb, vb, implementation="cudnn")
+            return out.astype(jnp.float32)
+        if kind not in ("xla", "cudnn"):
+            raise ValueError(f"unknown attention kernel {policy.attention!r}")
+        return _xla_attention(q, k, v, policy)
+
+    if policy.remat == "attention":
+        # Recompute the softmax in the backward pass: no tokens x tokens residuals.
+        core = jax.checkpoint(core)
+    return core(q, k, v)
+
+
+def head_mixing_attention(
+    q: jax.Array, k: jax.Array, v: jax.Array, policy: Policy = Policy()
+) -> jax.Array:
     """Attention across the heads of each token (B, T, H, d); tokens never mix.
 
     This is what the official V1 "Nystrom" blocks compute: xFormers' NystromAttention reads
@@ -173,9 +254,9 @@ def head_mixing_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array
     landmarks >= #heads it takes its exact softmax branch (REFERENCE 5.5).
     """
     scale = 1.0 / math.sqrt(q.shape[-1])
-    logits = einsum("btid,btjd->btij", q * scale, k)
+    logits = policy.einsum("btid,btjd->btij", q * scale, k)
     weights = jax.nn.softmax(logits, axis=-1)
-    return einsum("btij,btjd->btid", weights, v)
+    return policy.einsum("btij,btjd->btid", weights, v)
 
 
 class AttentionBlock(nn.Module):
@@ -189,6 +270,7 @@ class AttentionBlock(nn.Module):
     num_heads: int
     expansion: float = 4.0
     mixing: str = "tokens"
+    policy: Policy = Policy()
 
     @nn.compact
     def __call__(
@@ -198,12 +280,12 @@ class AttentionBlock(nn.Module):
         pos: jax.Array | None = None,
         pos_ctx: jax.Array | None = None,
     ) -> jax.Array:
-        c = x.shape[-1]
+        c, policy = x.shape[-1], self.policy
         ctx = x if context is None else context
         xq = LayerNorm(epsilon=1e-5, name="norm_attnx")(x)
         xc = LayerNorm(epsilon=1e-5, name="norm_attnctx")(ctx)
-        q = Dense(c, name="q")(xq)
-        kv = Dense(2 * c, name="kv")(xc)
+        q = policy.dense(c, name="q")(xq)
+        kv = policy.dense(2 * c, name="kv")(xc)
         # Official layout "(kv h d)": the first C output channels are k, the last C are v.
         k, v = kv[..., :c], kv[..., c:]
         if pos is not None:
@@ -212,39 +294,60 @@ class AttentionBlock(nn.Module):
             k = k + pos_ctx
         split = lambda t: t.reshape(*t.shape[:-1], self.num_heads, c // self.num_heads)  # noqa: E731
         attend = head_mixing_attention if self.mixing == "heads" else softmax_attention
-        o = attend(split(q), split(k), split(v))
+        o = attend(split(q), split(k), split(v), policy)
         o = o.reshape(*o.shape[:-2], c)
-        x = x + LayerScale(name="ls1")(Dense(c, name="out")(o))
-        return x + LayerScale(name="ls2")(Mlp(self.expansion, name="mlp")(x))
+        x = x + LayerScale(name="ls1")(policy.dense(c, name="out")(o))
+        return x + LayerScale(name="ls2")(Mlp(self.expansion, policy=policy, name="mlp")(x))
 
 
-HeadMixingBlock = functools.partial(AttentionBlock, mixing="heads")
+def depthwise_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array, policy: Policy) -> jax.Array:
+    """k x k depthwise convolution of NHWC `x` with an HWIO (k, k, 1, C) kernel, zero padding."""
+    k = kernel.shape[0]
+    p = k // 2
+    if policy.depthwise == "conv":
+        lhs, rhs = x, kernel
+        if policy.low_precision:
+            lhs, rhs = x.astype(jnp.bfloat16), kernel.astype(jnp.bfloat16)
+        out = lax.conv_general_dilated(
+            lhs,
+            rhs,
+            (1, 1),
+            ((p, p), (p, p)),
+            dimension_numbers=("NHWC", "HWIO", "NHWC"),
+            feature_group_count=x.shape[-1],
+            preferred_element_type=jnp.float32,
+        )
+        return out + bias
+    if policy.depthwise != "shifts":
+        raise ValueError(f"unknown depthwise kernel {policy.depthwise!r}")
+    # k*k shifted multiply-adds in float32 (exact in both precisions): one fused loop.
+    h, w = x.shape[1:3]
+    xp = jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0)))
+    out = xp[:, :h, :w, :] * kernel[0, 0, 0]
+    for i in range(k):
+        for j in range(k):
+            if i or j:
+                out = out + xp[:, i : i + h, j : j + w, :] * kernel[i, j, 0]
+    return out + bias
 
 
 class DepthwiseConv(nn.Module):
     """k x k depthwise convolution (groups = C, zero padding k//2) on NHWC maps.
 
-    Same parameters as `nn.Conv(C, (k, k), feature_group_count=C)` (kernel (k, k, 1, C), bias),
-    computed as k*k shifted multiply-adds: XLA:CPU's grouped convolution is ~20x slower.
+    Same parameters as `nn.Conv(C, (k, k), feature_group_count=C)` (kernel (k, k, 1, C), bias);
+    the kernel used is the policy's (`depthwise_conv`).
     """
 
     kernel_size: int = 7
     kernel_init: Any = dense_init
+    policy: Policy = Policy()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         k, c = self.kernel_size, x.shape[-1]
         kernel = self.param("kernel", self.kernel_init, (k, k, 1, c))
         bias = self.param("bias", nn.initializers.zeros, (c,))
-        h, w = x.shape[1:3]
-        p = k // 2
-        xp = jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0)))
-        out = xp[:, :h, :w, :] * kernel[0, 0, 0]
-        for i in range(k):
-            for j in range(k):
-                if i or j:
-                    out = out + xp[:, i : i + h, j : j + w, :] * kernel[i, j, 0]
-        return out + bias
+        return depthwise_conv(x, kernel, bias, self.policy)
 
 
 class CvnxtBlock(nn.Module):
@@ -253,14 +356,15 @@ class CvnxtBlock(nn.Module):
     expansion: int = 4
     kernel_size: int = 7
     eps: float = 1e-5
+    policy: Policy = Policy()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        c = x.shape[-1]
-        y = DepthwiseConv(self.kernel_size, name="dwconv")(x)
+        c, policy = x.shape[-1], self.policy
+        y = DepthwiseConv(self.kernel_size, policy=policy, name="dwconv")(x)
         y = LayerNorm(epsilon=self.eps, name="norm")(y)
-        y = gelu(Dense(self.expansion * c, name="pwconv1")(y))
-        y = Dense(c, name="pwconv2")(y)
+        y = gelu(policy.dense(self.expansion * c, name="pwconv1")(y))
+        y = policy.dense(c, name="pwconv2")(y)
         gamma = self.param("gamma", nn.initializers.ones, (c,))
         return x + gamma * y
 
@@ -273,28 +377,29 @@ class ConvUpsample(nn.Module):
 
     expansion: int = 4
     eps: float = 1e-5
+    policy: Policy = Policy()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        c = x.shape[-1]
+        c, policy = x.shape[-1], self.policy
+        block = policy.remat_module(CvnxtBlock)
         for i in range(2):
-            x = CvnxtBlock(self.expansion, eps=self.eps, name=f"convs_{i}")(x)
-        x = Conv(c // 2, (1, 1), name="up_0")(x)
-        x = geometry.upsample2x_align_corners(x)
-        return Conv(c // 2, (3, 3), padding=((1, 1), (1, 1)), kernel_init=dense_init, name="up_2")(
-            x
-        )
+            x = block(self.expansion, eps=self.eps, policy=policy, name=f"convs_{i}")(x)
+        x = policy.conv(c // 2, (1, 1), name="up_0")(x)
+        x = geometry.upsample2x_align_corners(x, banded=policy.banded)
+        return policy.conv(c // 2, (3, 3), padding=((1, 1), (1, 1)), name="up_2")(x)
 
 
 class ListAdapter(nn.Module):
     """Independent LayerNorm -> Linear -> GELU per input (official `ListAdapter`)."""
 
     hidden_dim: int
+    policy: Policy = Policy()
 
     @nn.compact
     def __call__(self, xs: list[jax.Array]) -> list[jax.Array]:
         out = []
         for i, x in enumerate(xs):
             x = LayerNorm(epsilon=1e-5, name=f"input_adapters_{i}_0")(x)
-            out.append(gelu(Dense(self.hidden_dim, name=f"input_adapters_{i}_1")(x)))
+            out.append(gelu(self.policy.dense(self.hidden_dim, name=f"input_adapters_{i}_1")(x)))
         return out

@@ -21,28 +21,31 @@ class UniDepthNet(nn.Module):
     `angles` (B, H, W, 2) of that K; `depths` [D8, D4, D2] NHWC; `depth` (B, H, W) the mean of
     the three maps resized to (H, W); `points` (B, H, W, 3) from the predicted camera;
     `depth_features` (B, h, w, D). With `rays` given, the depth head is conditioned on them.
+    `policy` overrides the one the config implies (`layers.policy_for`), e.g. to force a kernel.
     """
 
     cfg: ModelConfig
+    policy: layers.Policy | None = None
 
     @nn.compact
     def __call__(self, image: jax.Array, rays: jax.Array | None = None) -> dict[str, jax.Array]:
-        with layers.matmul_dtype(self.cfg.matmul_dtype):
-            return self._forward(image, rays)
-
-    def _forward(self, image: jax.Array, rays: jax.Array | None) -> dict[str, jax.Array]:
         cfg = self.cfg
+        policy = self.policy or layers.policy_for(cfg)
         if image.ndim != 4 or image.shape[-1] != 3:
             raise ValueError(f"UniDepthNet expects (B, H, W, 3), got {image.shape}")
         hw = tuple(image.shape[1:3])
         if cfg.encoder.kind == "vit":
-            feats, cls = DinoViT(cfg.encoder, name="pixel_encoder")(image)
+            feats, cls = DinoViT(cfg.encoder, policy, name="pixel_encoder")(image)
         else:
-            feats, cls = ConvNeXt(cfg.encoder, name="pixel_encoder")(image)
+            feats, cls = ConvNeXt(cfg.encoder, policy, name="pixel_encoder")(image)
         if cfg.encoder.is_dino:
             feats = [f + c[:, None, None, :] for f, c in zip(feats, cls)]
-        out = Decoder(cfg, name="pixel_decoder")(feats, cls, hw, rays)
-        depth = sum(geometry.resize_bilinear(d, hw, antialias=True) for d in out["depths"]) / 3.0
+        out = Decoder(cfg, policy, name="pixel_decoder")(feats, cls, hw, rays)
+        depth = sum(
+            geometry.resize_bilinear(d, hw, antialias=True, banded=policy.banded)
+            for d in out["depths"]
+        )
+        depth = depth / 3.0
         out["depth"] = depth[..., 0]
         out["points"] = geometry.spherical_zbuffer_to_euclidean(out["angles"], out["depth"])
         return out

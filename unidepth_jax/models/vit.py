@@ -8,6 +8,7 @@ not parameters here (the converter keeps them aside, see convert.py).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import flax.linen as nn
@@ -16,14 +17,7 @@ import jax.numpy as jnp
 
 from unidepth_jax import geometry
 from unidepth_jax.config import EncoderConfig
-from unidepth_jax.models.layers import (
-    FFN,
-    Conv,
-    Dense,
-    LayerNorm,
-    LayerScale,
-    softmax_attention,
-)
+from unidepth_jax.models.layers import FFN, LayerNorm, LayerScale, Policy, softmax_attention
 
 # DINOv2 pretraining init (timm ViT): trunc-normal 0.02 for linears.
 _init = nn.initializers.truncated_normal(0.02)
@@ -34,27 +28,31 @@ class PatchEmbed(nn.Module):
 
     embed_dim: int
     patch_size: int
+    policy: Policy = Policy()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         p = self.patch_size
-        return Conv(
+        conv = self.policy.conv(
             self.embed_dim, (p, p), strides=(p, p), padding="VALID", kernel_init=_init, name="proj"
-        )(x)
+        )
+        return conv(x)
 
 
 class Attention(nn.Module):
     """Multi-head self-attention with a fused qkv projection split as (3, heads, head_dim)."""
 
     num_heads: int
+    policy: Policy = Policy()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         b, t, c = x.shape
-        qkv = Dense(3 * c, kernel_init=_init, name="qkv")(x)
+        dense = functools.partial(self.policy.dense, kernel_init=_init)
+        qkv = dense(3 * c, name="qkv")(x)
         qkv = qkv.reshape(b, t, 3, self.num_heads, c // self.num_heads)
-        o = softmax_attention(qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2])
-        return Dense(c, kernel_init=_init, name="proj")(o.reshape(b, t, c))
+        o = softmax_attention(qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2], self.policy)
+        return dense(c, name="proj")(o.reshape(b, t, c))
 
 
 class Block(nn.Module):
@@ -62,19 +60,21 @@ class Block(nn.Module):
 
     num_heads: int
     mlp_ratio: float
+    policy: Policy = Policy()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        c = x.shape[-1]
-        y = Attention(self.num_heads, name="attn")(LayerNorm(epsilon=1e-6, name="norm1")(x))
+        c, policy = x.shape[-1], self.policy
+        y = Attention(self.num_heads, policy, name="attn")(LayerNorm(epsilon=1e-6, name="norm1")(x))
         x = x + LayerScale(name="ls1")(y)
-        y = FFN(int(c * self.mlp_ratio), kernel_init=_init, name="mlp")(
-            LayerNorm(epsilon=1e-6, name="norm2")(x)
-        )
+        ffn = FFN(int(c * self.mlp_ratio), kernel_init=_init, policy=policy, name="mlp")
+        y = ffn(LayerNorm(epsilon=1e-6, name="norm2")(x))
         return x + LayerScale(name="ls2")(y)
 
 
-def interpolate_pos_embed(pos_embed: jax.Array, h: int, w: int, offset: float = 0.1) -> jax.Array:
+def interpolate_pos_embed(
+    pos_embed: jax.Array, h: int, w: int, offset: float = 0.1, banded: bool = False
+) -> jax.Array:
     """Resample the (1, 1+M*M, C) table to an h x w token grid exactly as DINOv2 does.
 
     PyTorch bicubic (A=-0.75, clamped taps) driven by scale factors (n + offset) / M, which is
@@ -88,7 +88,7 @@ def interpolate_pos_embed(pos_embed: jax.Array, h: int, w: int, offset: float = 
     cls_pos, grid = pos_embed[:, :1], pos_embed[0, 1:].reshape(m, m, -1)
     wh = geometry.torch_bicubic_weights(m, h, (h + offset) / m)
     ww = geometry.torch_bicubic_weights(m, w, (w + offset) / m)
-    grid = geometry.apply_separable(grid[None].astype(jnp.float32), wh, ww)
+    grid = geometry.apply_separable(grid[None].astype(jnp.float32), wh, ww, banded)
     return jnp.concatenate([cls_pos, grid.reshape(1, h * w, -1).astype(pos_embed.dtype)], axis=1)
 
 
@@ -96,16 +96,17 @@ class DinoViT(nn.Module):
     """DINOv2 ViT returning every block's patch tokens (B, h, w, C) and class token (B, C)."""
 
     cfg: EncoderConfig
+    policy: Policy = Policy()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> tuple[list[jax.Array], list[jax.Array]]:
-        cfg = self.cfg
+        cfg, policy = self.cfg, self.policy
         b, hh, ww, _ = x.shape
         p = cfg.patch_size
         if hh % p or ww % p:
             raise ValueError(f"ViT input {hh}x{ww} must be a multiple of the patch size {p}")
         h, w = hh // p, ww // p
-        tokens = PatchEmbed(cfg.embed_dim, p, name="patch_embed")(x)
+        tokens = PatchEmbed(cfg.embed_dim, p, policy, name="patch_embed")(x)
         if cfg.freeze_patch_embed:
             # Official training computes the patch embedding under no_grad (REFERENCE 4.6).
             tokens = jax.lax.stop_gradient(tokens)
@@ -114,10 +115,11 @@ class DinoViT(nn.Module):
         cls = self.param("cls_token", nn.initializers.normal(1e-6), (1, 1, cfg.embed_dim))
         pos = self.param("pos_embed", _init, (1, 1 + m * m, cfg.embed_dim))
         tokens = jnp.concatenate([jnp.broadcast_to(cls, (b, 1, cfg.embed_dim)), tokens], axis=1)
-        tokens = tokens + interpolate_pos_embed(pos, h, w, cfg.interpolate_offset)
+        tokens = tokens + interpolate_pos_embed(pos, h, w, cfg.interpolate_offset, policy.banded)
         feats, cls_tokens = [], []
+        block = policy.remat_module(Block)
         for i in range(cfg.depth):
-            tokens = Block(cfg.num_heads, cfg.mlp_ratio, name=f"blocks_{i}")(tokens)
+            tokens = block(cfg.num_heads, cfg.mlp_ratio, policy, name=f"blocks_{i}")(tokens)
             cls_tokens.append(tokens[:, 0])
             feats.append(tokens[:, 1:].reshape(b, h, w, cfg.embed_dim))
         return feats, cls_tokens

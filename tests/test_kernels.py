@@ -1,0 +1,128 @@
+"""Every kernel family and remat policy computes the official function (forced on CPU)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import PARITY_TOL, fixture_path, load_npz, nhwc, rel_err
+from safetensors.numpy import load_file
+
+from unidepth_jax import convert, geometry
+from unidepth_jax.models import layers
+from unidepth_jax.models.unidepth import UniDepthNet
+
+# Kernel choices the CPU default never takes at fixture sizes: the head loop only runs above
+# a logits threshold, so force it with threshold 0.
+FORCED = {
+    "gpu": dict(kernels="gpu"),
+    "tpu": dict(kernels="tpu"),
+    "cpu_head_loop": dict(policy=layers.Policy(head_loop_min_logits=0)),
+}
+
+
+def _forward(cfg, params, x, policy=None):
+    fn = jax.jit(lambda p, im: UniDepthNet(cfg, policy).apply({"params": p}, im))
+    return fn(params, x)
+
+
+@pytest.mark.parametrize("variant", sorted(FORCED))
+@pytest.mark.parametrize("name,case", [("tiny_a", "ed_b2_70x84"), ("tiny_c", "ed_b1_64x96")])
+def test_forced_kernels_match_official(variant, name, case, request):
+    cfg, params = request.getfixturevalue(name)
+    opts = dict(FORCED[variant])
+    policy = opts.pop("policy", None)
+    cfg = dataclasses.replace(cfg, **opts)
+    z = load_npz(name, f"{case}.npz")
+    out = _forward(cfg, params, jnp.asarray(nhwc(z["image"])), policy)
+    errs = {
+        "depth": rel_err(out["depth"], z["depth"][:, 0]),
+        "intrinsics": rel_err(out["intrinsics"], z["intrinsics"]),
+        "depth_features": rel_err(out["depth_features"], nhwc(z["depth_features"])),
+    }
+    print(
+        f"\n{name}/{case} kernels={variant}: " + ", ".join(f"{k}={v:.1e}" for k, v in errs.items())
+    )
+    assert max(errs.values()) < PARITY_TOL, errs
+
+
+def test_policy_selection():
+    """ "auto" picks the backend's family; cuDNN attention only with bf16 operands."""
+    from unidepth_jax.config import ModelConfig
+
+    f32 = ModelConfig()
+    bf16 = dataclasses.replace(f32, matmul_dtype="bfloat16")
+    assert layers.policy_for(f32, backend="cpu") == layers.Policy()
+    gpu = layers.policy_for(f32, backend="gpu")
+    assert (gpu.attention, gpu.depthwise, gpu.resample) == ("xla", "conv", "banded")
+    assert layers.policy_for(bf16, backend="gpu").attention == "cudnn"
+    assert layers.policy_for(dataclasses.replace(bf16, kernels="gpu"), backend="cpu") == (
+        layers.policy_for(bf16, backend="gpu")
+    )
+    tpu = layers.policy_for(f32, backend="tpu")
+    assert (tpu.attention, tpu.depthwise, tpu.resample) == ("xla", "conv", "dense")
+    with pytest.raises(ValueError, match="kernels"):
+        dataclasses.replace(f32, kernels="fpga").validate()
+    with pytest.raises(ValueError, match="remat"):
+        dataclasses.replace(f32, remat="everything").validate()
+
+
+@pytest.mark.parametrize(
+    "n_in,n_out,kind",
+    [(37, 12, "aa"), (12, 37, "aa"), (9, 18, "ac"), (16, 23, "bicubic"), (480, 462, "aa")],
+)
+def test_banded_resampling_equals_dense(n_in, n_out, kind):
+    if kind == "aa":
+        w = geometry.linear_weights(n_in, n_out, True)
+    elif kind == "ac":
+        w = geometry.align_corners_weights(n_in, n_out)
+    else:
+        w = geometry.torch_bicubic_weights(n_in, n_out, (n_out + 0.1) / n_in)
+    idx, band = geometry.band_of(w)
+    assert idx.shape[1] < n_in  # really banded
+    rebuilt = np.zeros_like(w)
+    for t in range(idx.shape[1]):
+        np.add.at(rebuilt, (np.arange(n_out), idx[:, t]), band[:, t])
+    np.testing.assert_array_equal(rebuilt, w)
+    x = jnp.asarray(np.random.default_rng(0).standard_normal((2, n_in, 5, 3)), jnp.float32)
+    eye = np.eye(5)
+    dense = geometry.apply_separable(x, w, eye, banded=False)
+    banded = geometry.apply_separable(x, w, eye, banded=True)
+    np.testing.assert_allclose(banded, dense, rtol=1e-5, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def grad_case():
+    z = load_npz("tiny_a", "grads_b2_56x70.npz")
+    ref = load_file(fixture_path("tiny_a", "grads_b2_56x70.safetensors"))
+    return z, ref
+
+
+@pytest.mark.parametrize("remat", ["attention", "blocks"])
+def test_remat_keeps_official_gradients(tiny_a, grad_case, remat):
+    """Rematerialisation changes memory, never the gradients (the official dS/dparam)."""
+    cfg, params = tiny_a
+    cfg = dataclasses.replace(cfg, remat=remat)
+    z, ref = grad_case
+    x = jnp.asarray(nhwc(z["image"]))
+    # Head loop forced so the attention remat wraps the CPU kernel, not only XLA's form.
+    policy = dataclasses.replace(layers.policy_for(cfg), head_loop_min_logits=0)
+
+    def S(p):
+        out = UniDepthNet(cfg, policy).apply({"params": p}, x)
+        return (
+            jnp.sum(z["w_depth"][:, 0] * out["depth"])
+            + jnp.sum(z["w_int"] * out["intrinsics"][:, :2, :])
+            + jnp.sum(nhwc(z["w_feat"]) * out["depth_features"])
+        )
+
+    text = str(jax.make_jaxpr(jax.grad(S))(params))
+    # Rematerialised regions show up as checkpoint (remat) equations in the jaxpr.
+    assert text.count("checkpoint[") + text.count("remat") > 0, f"remat={remat} did nothing"
+    grads = jax.device_get(jax.jit(jax.grad(S))(params))
+    ours = convert.params_to_state_dict(grads)
+    errs = {k: rel_err(ours[k], g) for k, g in ref.items() if np.any(g)}
+    worst = max(errs, key=errs.get)
+    print(f"\nremat={remat}: worst gradient {worst} {errs[worst]:.1e}")
+    assert errs[worst] < 1e-4
