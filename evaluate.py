@@ -15,7 +15,7 @@ from absl import app, flags
 from absl import logging as absl_logging
 from ml_collections import config_flags
 
-from unidepth_jax import evaluation
+from unidepth_jax import compile_cache, evaluation
 from unidepth_jax.data import pipeline
 from unidepth_jax.data.config import dataset_entry, default_data_config
 from unidepth_jax.inference import UniDepthV1
@@ -40,6 +40,12 @@ _DIODE = flags.DEFINE_multi_string(
 )
 _SAVE = flags.DEFINE_integer("save_images", 4, "Panels (RGB|GT|pred|error) per dataset.")
 _RAW = flags.DEFINE_bool("raw_params", False, "Training workdirs: raw params instead of EMA.")
+_CACHE = flags.DEFINE_string(
+    "compile_cache",
+    None,
+    "Persistent XLA compilation cache directory, or 'off' (default: $UNIDEPTH_JAX_CACHE or "
+    "~/.cache/unidepth_jax/xla).",
+)
 flags.mark_flags_as_required(["ckpt"])
 
 
@@ -47,6 +53,7 @@ def main(argv: list[str]) -> None:
     """Entry point."""
     del argv
     absl_logging.set_verbosity(absl_logging.WARNING)
+    compile_cache.enable(_CACHE.value)
     data_cfg = _CONFIG.value.data if _CONFIG.value is not None else default_data_config()
     entries = {e["name"]: e for e in data_cfg.eval_datasets}
     chosen = {}

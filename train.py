@@ -13,10 +13,17 @@ from absl import app, flags
 from absl import logging as absl_logging
 from ml_collections import config_flags
 
+from unidepth_jax import compile_cache
 from unidepth_jax.train.trainer import train_and_evaluate
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file.")
 _WORKDIR = flags.DEFINE_string("workdir", None, "Where checkpoints and metrics go.")
+_CACHE = flags.DEFINE_string(
+    "compile_cache",
+    None,
+    "Persistent XLA compilation cache directory, or 'off' (default: $UNIDEPTH_JAX_CACHE or "
+    "~/.cache/unidepth_jax/xla).",
+)
 flags.mark_flags_as_required(["config", "workdir"])
 
 
@@ -25,6 +32,7 @@ def main(argv: list[str]) -> None:
     del argv
     # Orbax logs every save at INFO through absl; keep the console for the progress bar.
     absl_logging.set_verbosity(absl_logging.WARNING)
+    compile_cache.enable(_CACHE.value)
     logging.getLogger("unidepth_jax").setLevel(logging.INFO)
     train_and_evaluate(_CONFIG.value, _WORKDIR.value)
 

@@ -6,6 +6,9 @@ import os
 # compile times of the tiny models (compiles dominate the suite); numerics are unchanged.
 os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# The persistent compilation cache is on by default for users; tests stay hermetic (each
+# test that wants it names its own directory, tests/test_compile_cache.py).
+os.environ.setdefault("UNIDEPTH_JAX_CACHE", "off")
 
 from pathlib import Path  # noqa: E402
 

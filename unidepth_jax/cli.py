@@ -171,7 +171,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="unidepth-jax", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, (help_, add, _) in COMMANDS.items():
-        add(sub.add_parser(name, help=help_, description=help_))
+        sp = sub.add_parser(name, help=help_, description=help_)
+        add(sp)
+        sp.add_argument(
+            "--compile-cache",
+            metavar="DIR|off",
+            default=None,
+            help="persistent XLA compilation cache (default: $UNIDEPTH_JAX_CACHE or "
+            "~/.cache/unidepth_jax/xla); 'off' disables it",
+        )
     return parser
 
 
@@ -182,6 +190,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         a = parser.parse_args(argv)
     except SystemExit as e:  # argparse: 2 on bad usage, 0 for --help
         return int(e.code or 0)
+    from unidepth_jax import compile_cache
+
+    compile_cache.enable(a.compile_cache)
     try:
         return COMMANDS[a.command][2](a)
     except UsageError as e:

@@ -183,16 +183,21 @@ class UniDepthV1:
         sharding: Any = None,
         dtype: Any = None,
         ema: bool = True,
+        compile_cache: str | Path | None = None,
         **overrides: Any,
     ) -> UniDepthV1:
         """Load a checkpoint: converted folder, official folder, hf://owner/name, or a training
         workdir (its latest checkpoint, EMA params unless `ema=False`).
 
         `sharding` and `dtype` place and cast the params as they are read (see
-        `checkpoints.load`). Keyword overrides replace ModelConfig fields (e.g.
-        `quirk_points_network_k=True`).
+        `checkpoints.load`). `compile_cache` is a directory or "off" for the persistent
+        compilation cache (default on, see `unidepth_jax.compile_cache`). Keyword overrides
+        replace ModelConfig fields (e.g. `quirk_points_network_k=True`).
         """
         from unidepth_jax import checkpoints
+        from unidepth_jax import compile_cache as cache
+
+        cache.enable(compile_cache)
 
         cfg, params = checkpoints.load(path, sharding=sharding, dtype=dtype, ema=ema)
         if overrides:
