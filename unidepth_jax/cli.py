@@ -142,8 +142,11 @@ def run_export(a: argparse.Namespace) -> int:
     """`export`: serialise the jitted inference function and its params to OUT."""
     from unidepth_jax import export
 
+    try:
+        platforms = export.check_platforms(a.platforms.split(",")) if a.platforms else None
+    except ValueError as e:
+        raise UsageError(f"--platforms {a.platforms}: {e}") from e
     model = _load_model(a.ckpt)
-    platforms = tuple(a.platforms.split(",")) if a.platforms else None
     path = export.export_model(
         model,
         a.out,
@@ -153,7 +156,10 @@ def run_export(a: argparse.Namespace) -> int:
         platforms=platforms,
         checkpoint=str(a.ckpt),
     )
-    print(f"exported to {path} (run it with: python {path / 'run_exported.py'} --help)")
+    print(
+        f"exported to {path} (needs only: pip install -r {path / 'requirements.txt'}; "
+        f"run it with: python {path / 'run_exported.py'} --help)"
+    )
     return 0
 
 

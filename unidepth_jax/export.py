@@ -1,6 +1,7 @@
 """Export the jitted inference function with `jax.export` (StableHLO) plus its params.
 
-The artifact is a folder (see `export_runtime` for the layout and the loader). Params are an
+The artifact is a folder (see `export_runtime` for the layout and the loader); its
+`requirements.txt` pins what the loader needs to the versions exported with. Params are an
 input of the exported function rather than baked-in constants: the StableHLO stays small, the
 weights live in a plain `.npz` that can be swapped, and one export serves any checkpoint of
 the same architecture. Shapes are static: the function is exported for one batch size and one
@@ -9,6 +10,8 @@ input image size (`infer`'s letterbox and resampling weights are fixed at trace 
 
 from __future__ import annotations
 
+import importlib.metadata
+import platform
 import shutil
 from collections.abc import Sequence
 from pathlib import Path
@@ -35,6 +38,39 @@ def param_names(params) -> list[str]:
     return ["/".join(str(getattr(k, "key", k)) for k in path) for path in paths]
 
 
+def runtime_requirements() -> dict[str, str]:
+    """Versions installed here of what the artifact's loader needs (`RUNTIME_PACKAGES`)."""
+    return {n: importlib.metadata.version(n) for n in export_runtime.RUNTIME_PACKAGES}
+
+
+def requirements_txt(reqs: dict[str, str], platforms: Sequence[str]) -> str:
+    """The artifact's requirements.txt: the exported-with versions, pinned."""
+    lines = [
+        "# Runtime of this unidepth-jax export, pinned to the versions it was exported with",
+        "# (see manifest.json). Install: pip install -r requirements.txt",
+    ]
+    if "cuda" in platforms:
+        lines.append(
+            f"# On an NVIDIA GPU, also: pip install 'jax[cuda12]=={reqs['jax']}' (or cuda13)"
+        )
+    return "\n".join(lines + [f"{n}=={v}" for n, v in reqs.items()]) + "\n"
+
+
+def check_platforms(platforms: Sequence[str] | None) -> tuple[str, ...] | None:
+    """Validate `jax.export` platform names (None: this backend)."""
+    if platforms is None:
+        return None
+    platforms = tuple(platforms)
+    bad = [p for p in platforms if p not in export_runtime.PLATFORMS]
+    if bad or not platforms or len(set(platforms)) != len(platforms):
+        hint = " ('gpu' is cuda or rocm)" if "gpu" in bad else ""
+        raise ValueError(
+            f"platforms {list(platforms)}: need distinct names among "
+            f"{list(export_runtime.PLATFORMS)}{hint}"
+        )
+    return platforms
+
+
 def export_model(
     model: UniDepthV1,
     out: str | Path,
@@ -48,6 +84,7 @@ def export_model(
     h, w = (int(v) for v in shape)
     if batch < 1 or h < 1 or w < 1:
         raise ValueError(f"need positive batch and shape, got batch={batch}, shape={shape}")
+    platforms = check_platforms(platforms)
     cfg = model.config
     leaves, treedef = jax.tree_util.tree_flatten(model.params)
     flat = [np.asarray(v) for v in leaves]
@@ -68,6 +105,7 @@ def export_model(
     out.mkdir(parents=True, exist_ok=True)
     (out / "exported.bin").write_bytes(exported.serialize())
     np.savez(out / "params.npz", **{f"p{i:04d}": v for i, v in enumerate(flat)})
+    reqs = runtime_requirements()
     out_avals = jax.tree_util.tree_unflatten(exported.out_tree, exported.out_avals)
     manifest = {
         "format": export_runtime.FORMAT,
@@ -94,10 +132,14 @@ def export_model(
         "platforms": list(exported.platforms),
         "calling_convention_version": exported.calling_convention_version,
         "jax_version": jax.__version__,
+        # What run_exported.py needs (and checks before importing jax), as exported with.
+        "requirements": reqs,
+        "python_version": platform.python_version(),
         "network_shape": list(cfg.image_shape),
         "model_config": cfg.to_dict(),
         "checkpoint": checkpoint,
     }
     (out / "manifest.json").write_text(compact_json(manifest) + "\n")
+    (out / "requirements.txt").write_text(requirements_txt(reqs, exported.platforms))
     shutil.copyfile(export_runtime.__file__, out / "run_exported.py")
     return out
