@@ -334,3 +334,21 @@ def _known(cls: type, d: Mapping[str, Any]) -> dict[str, Any]:
 
 def _make(cls: type, d: Mapping[str, Any]) -> Any:
     return cls(**_known(cls, d))
+
+
+def load_experiment(path: str | Path) -> Any:
+    """The `get_config()` ConfigDict of an experiment file (`configs/vit_l.py`), or of a name
+    in the repository's `configs/` folder (`"vit_l"`)."""
+    import importlib.util
+
+    p = Path(path)
+    if not p.suffix:
+        p = Path(__file__).resolve().parents[1] / "configs" / f"{p.name}.py"
+    if not p.is_file():
+        raise FileNotFoundError(f"experiment config {path} not found (expected a .py file)")
+    spec = importlib.util.spec_from_file_location(f"_unidepth_experiment_{p.stem}", p)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    if not hasattr(module, "get_config"):
+        raise ValueError(f"{p} defines no get_config()")
+    return module.get_config()

@@ -1,0 +1,132 @@
+"""Memory of a compiled train step per device, and the memory a device has.
+
+The step is lowered on abstract values (`jax.eval_shape`: nothing is allocated) with the same
+shardings the trainer uses, compiled, and read back with `compiled.memory_analysis()`, which
+reports the partitioned (per-device) program. Used by the trainer's preflight and by
+`benchmarks/train_step.py`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from jax.sharding import Mesh
+
+from unidepth_jax.config import ModelConfig
+from unidepth_jax.models.unidepth import init_params
+from unidepth_jax.train import optim, sharding
+from unidepth_jax.train.step import init_state, step_settings, train_step
+
+GiB = 2**30
+
+
+@dataclasses.dataclass(frozen=True)
+class StepMemory:
+    """Bytes per device of one compiled train step (XLA's buffer assignment)."""
+
+    arguments: int  # state + batch shards
+    outputs: int
+    aliased: int  # outputs written into donated arguments
+    temp: int  # activations kept for the backward pass, workspace
+
+    @property
+    def peak(self) -> int:
+        """Arguments, outputs and temporaries alive at once (donated outputs counted once)."""
+        return self.arguments + self.outputs - self.aliased + self.temp
+
+    def describe(self) -> str:
+        """One line in GiB."""
+        return (
+            f"{self.peak / GiB:.2f} GiB per device (temp {self.temp / GiB:.2f}, "
+            f"arguments {self.arguments / GiB:.2f}, outputs {self.outputs / GiB:.2f}, "
+            f"aliased {self.aliased / GiB:.2f})"
+        )
+
+
+def abstract_batch(images: int, hw: tuple[int, int]) -> dict[str, jax.ShapeDtypeStruct]:
+    """Shapes and dtypes of a training batch of `images` images at network size `hw`."""
+    s = jax.ShapeDtypeStruct
+    h, w = hw
+    return {
+        "image": s((images, h, w, 3), jnp.float32),
+        "depth": s((images, h, w), jnp.float32),
+        "depth_mask": s((images, h, w), jnp.bool_),
+        "K": s((images, 3, 3), jnp.float32),
+        "flip": s((images,), jnp.bool_),
+        "si": s((images,), jnp.bool_),
+    }
+
+
+def build_step(config: Any, mesh: Mesh, total_steps: int | None = None):
+    """(jitted step, tx, abstract state, state shardings) exactly as the trainer builds them."""
+    cfg = ModelConfig.from_dict(config.model)
+    total = int(total_steps or config.total_steps)
+    rng = jax.random.PRNGKey(0)
+    abstract_params = jax.eval_shape(lambda: init_params(cfg, rng))
+    tx = optim.make_optimizer(config.optimizer, abstract_params, total)
+    abstract_state = jax.eval_shape(lambda p: init_state(p, tx, rng), abstract_params)
+    state_shardings = sharding.tree_shardings(abstract_state, mesh)
+    step_fn = jax.jit(
+        functools.partial(train_step, cfg=cfg, tx=tx, tc=step_settings(config)),
+        in_shardings=(state_shardings, sharding.batch_sharding(mesh)),
+        out_shardings=(state_shardings, sharding.replicated(mesh)),
+        donate_argnums=(0,),
+    )
+    return step_fn, tx, abstract_state, state_shardings
+
+
+def compile_step(config: Any, mesh: Mesh, hw: tuple[int, int], images: int):
+    """Compile the train step for `images` global images at `hw`; (compiled, StepMemory)."""
+    step_fn, _, abstract_state, _ = build_step(config, mesh)
+    compiled = step_fn.lower(abstract_state, abstract_batch(images, hw)).compile()
+    return compiled, step_memory(compiled)
+
+
+def step_memory(compiled: Any) -> StepMemory:
+    """StepMemory of a compiled (jitted and lowered) function."""
+    m = compiled.memory_analysis()
+    return StepMemory(
+        arguments=int(m.argument_size_in_bytes),
+        outputs=int(m.output_size_in_bytes),
+        aliased=int(m.alias_size_in_bytes),
+        temp=int(m.temp_size_in_bytes),
+    )
+
+
+def device_memory(device: Any | None = None) -> tuple[int | None, str]:
+    """(bytes one device can hold, where the number comes from); None if unknown.
+
+    Accelerators report `bytes_limit` in `memory_stats()`; on CPU all forced devices share
+    the host, so the host's available memory is divided among them.
+    """
+    device = device or jax.local_devices()[0]
+    try:
+        stats = device.memory_stats() or {}
+    except Exception:  # noqa: BLE001 (not every backend implements it)
+        stats = {}
+    if stats.get("bytes_limit"):
+        return int(stats["bytes_limit"]), f"{device.device_kind} memory_stats()"
+    available = _host_available()
+    if available is None:
+        return None, "unknown"
+    n = max(1, len(jax.local_devices()))
+    return available // n, f"host MemAvailable / {n} local devices"
+
+
+def _host_available() -> int | None:
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError):
+        return None
