@@ -40,7 +40,8 @@ class CameraHead(nn.Module):
             t = block(self.num_heads, self.expansion, policy=policy, name=f"layers_{i}")(
                 t, None, q_pos
             )
-        return Mlp(2, out_dim=1, policy=policy, name="out")(t)[..., 0]
+        # float32 out: the raw values are exponentiated into focal lengths.
+        return Mlp(2, out_dim=1, policy=policy, f32_out=True, name="out")(t)[..., 0]
 
 
 def intrinsics_from_raw(raw: jax.Array, hw: tuple[int, int]) -> jax.Array:

@@ -80,7 +80,8 @@ class DepthHead(nn.Module):
             y = up((y + e_cur).reshape(b, size[0], size[1], width))
             size, width = (2 * size[0], 2 * size[1]), width // 2
             # The stage output is read before that stage's attention blocks.
-            out = policy.conv(1, (3, 3), padding=((1, 1), (1, 1)), name=f"out{name}")
+            # float32 out: log-depth, exponentiated below.
+            out = policy.conv(1, (3, 3), True, padding=((1, 1), (1, 1)), name=f"out{name}")
             outs.append(out(y))
             y = y.reshape(b, size[0] * size[1], width)
             if e_next is not None:

@@ -50,8 +50,9 @@ class Policy:
     """How one trace of the network computes: matmul precision, kernels and remat.
 
     A hashable module attribute passed down explicitly (as Flax modules take `dtype`), built
-    from a ModelConfig by `policy_for`. `matmul_dtype="bfloat16"` means bf16 matmul/conv
-    operands with float32 accumulation; activations, norms and softmax stay float32.
+    from a ModelConfig by `policy_for`. `matmul_dtype="bfloat16"` is mixed precision as
+    torch.autocast does it: matmul/conv operands and outputs in bf16 (accumulated in float32),
+    while LayerNorm, softmax, the residual streams and the heads' final outputs stay float32.
     """
 
     matmul_dtype: str = "float32"
@@ -72,18 +73,30 @@ class Policy:
         """Whether resampling uses each row's non-zero taps instead of dense matrices."""
         return self.resample == "banded"
 
-    def dense(self, features: int, **kwargs: Any) -> nn.Dense:
-        """nn.Dense with the decoder init and this policy's matmul precision."""
+    def dense(self, features: int, f32_out: bool = False, **kwargs: Any) -> nn.Dense:
+        """nn.Dense with the decoder init and this policy's matmul precision.
+
+        In bf16 mode the output is bf16 too (as under torch.autocast), except with
+        `f32_out=True` (heads whose outputs are exponentiated or read as numbers).
+        """
         kwargs.setdefault("kernel_init", dense_init)
         if self.low_precision:
-            kwargs["dot_general"] = _bf16_dot_general
+            if f32_out:
+                kwargs["dot_general"] = _bf16_dot_general
+            else:
+                kwargs.update(dtype=jnp.bfloat16, dot_general=_bf16_dot_general_bf16_out)
         return nn.Dense(features, **kwargs)
 
-    def conv(self, features: int, kernel_size: tuple[int, ...], **kwargs: Any) -> nn.Conv:
-        """nn.Conv with the decoder init and this policy's matmul precision."""
+    def conv(
+        self, features: int, kernel_size: tuple[int, ...], f32_out: bool = False, **kwargs: Any
+    ) -> nn.Conv:
+        """nn.Conv with the decoder init and this policy's matmul precision (see `dense`)."""
         kwargs.setdefault("kernel_init", dense_init)
         if self.low_precision:
-            kwargs["conv_general_dilated"] = _bf16_conv
+            if f32_out:
+                kwargs["conv_general_dilated"] = _bf16_conv
+            else:
+                kwargs.update(dtype=jnp.bfloat16, conv_general_dilated=_bf16_conv_bf16_out)
         return nn.Conv(features, kernel_size, **kwargs)
 
     def einsum(self, spec: str, a: jax.Array, b: jax.Array) -> jax.Array:
@@ -139,6 +152,16 @@ def _bf16_conv(lhs, rhs, *args, **kwargs):
     )
 
 
+# Accumulate in float32 whatever the backend's default, round the result to bf16 once.
+def _bf16_dot_general_bf16_out(lhs, rhs, dims, precision=None, preferred_element_type=None):
+    out = _bf16_dot_general(lhs, rhs, dims, precision, preferred_element_type)
+    return out.astype(jnp.bfloat16)
+
+
+def _bf16_conv_bf16_out(lhs, rhs, *args, **kwargs):
+    return _bf16_conv(lhs, rhs, *args, **kwargs).astype(jnp.bfloat16)
+
+
 # Exact two-pass variance: DINOv2 residual streams carry large-magnitude channels.
 LayerNorm = functools.partial(nn.LayerNorm, use_fast_variance=False)
 
@@ -166,13 +189,14 @@ class Mlp(nn.Module):
     out_dim: int | None = None
     eps: float = 1e-5
     policy: Policy = Policy()
+    f32_out: bool = False  # see Policy.dense
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         d = x.shape[-1]
         x = LayerNorm(epsilon=self.eps, name="norm")(x)
         x = gelu(self.policy.dense(int(d * self.expansion), name="proj1")(x))
-        return self.policy.dense(self.out_dim or d, name="proj2")(x)
+        return self.policy.dense(self.out_dim or d, self.f32_out, name="proj2")(x)
 
 
 class FFN(nn.Module):
@@ -203,14 +227,15 @@ def _head_loop_attention(q: jax.Array, k: jax.Array, v: jax.Array, policy: Polic
     # one more pass over the logits.
     scale = 1.0 / math.sqrt(q.shape[-1])
     qh, kh, vh = (jnp.moveaxis(t, 2, 0) for t in (q * scale, k, v))
-    out = jax.lax.map(lambda a: _attend_one_head(*a, policy), (qh, kh, vh))
+    out = jax.lax.map(lambda a: _attend_one_head(*a, policy).astype(q.dtype), (qh, kh, vh))
     return jnp.moveaxis(out, 0, 2)
 
 
 def _xla_attention(q: jax.Array, k: jax.Array, v: jax.Array, policy: Policy) -> jax.Array:
+    dtype = q.dtype
     if policy.low_precision:
         q, k, v = (t.astype(jnp.bfloat16) for t in (q, k, v))
-    return jax.nn.dot_product_attention(q, k, v, implementation="xla").astype(jnp.float32)
+    return jax.nn.dot_product_attention(q, k, v, implementation="xla").astype(dtype)
 
 
 def _cudnn_applies(q: jax.Array) -> bool:
@@ -233,7 +258,7 @@ def softmax_attention(
         if kind == "cudnn" and _cudnn_applies(q):
             qb, kb, vb = (t.astype(jnp.bfloat16) for t in (q, k, v))
             out = jax.nn.dot_product_attention(qb, kb, vb, implementation="cudnn")
-            return out.astype(jnp.float32)
+            return out.astype(q.dtype)
         if kind not in ("xla", "cudnn"):
             raise ValueError(f"unknown attention kernel {policy.attention!r}")
         return _xla_attention(q, k, v, policy)
@@ -256,7 +281,7 @@ def head_mixing_attention(
     scale = 1.0 / math.sqrt(q.shape[-1])
     logits = policy.einsum("btid,btjd->btij", q * scale, k)
     weights = jax.nn.softmax(logits, axis=-1)
-    return policy.einsum("btij,btjd->btid", weights, v)
+    return policy.einsum("btij,btjd->btid", weights, v).astype(q.dtype)
 
 
 class AttentionBlock(nn.Module):
