@@ -88,3 +88,29 @@ def shape_for_step(seed: int, step: int, c: Mapping[str, Any]) -> tuple[int, int
     if mode == "buckets":
         return snap_to_bucket(shape, list(c["buckets"]) or auto_buckets(c))
     raise ValueError(f"data.shape.mode must be continuous, buckets or fixed, not {mode!r}")
+
+
+def possible_shapes(
+    c: Mapping[str, Any], seed: int = 0, draws: int = 20000
+) -> list[tuple[int, int]]:
+    """Every network shape the policy can produce (continuous: those seen in `draws` draws of
+    the official sampler), largest pixel count first."""
+    mode = c["mode"]
+    if mode == "fixed":
+        found = {tuple(int(v) for v in s) for s in c["fixed_shapes"]}
+    elif mode == "buckets":
+        found = {tuple(int(v) for v in s) for s in (list(c["buckets"]) or auto_buckets(c))}
+    else:
+        rng = np.random.default_rng([_SHAPE_STREAM, int(seed), 0x0A11])
+        found = {sample_official_shape(rng, c) for _ in range(draws)}
+    return sorted(found, key=lambda s: (-s[0] * s[1], s))
+
+
+def largest_shape(c: Mapping[str, Any]) -> tuple[int, int]:
+    """The shape with the most pixels the policy can produce (sizes the memory preflight)."""
+    return possible_shapes(c)[0]
+
+
+def distinct_shapes(seed: int, steps: int, c: Mapping[str, Any], start: int = 0) -> int:
+    """How many distinct shapes (= train-step compiles) steps start..start+steps-1 draw."""
+    return len({shape_for_step(seed, k, c) for k in range(start, start + steps)})

@@ -62,6 +62,18 @@ def abstract_batch(images: int, hw: tuple[int, int]) -> dict[str, jax.ShapeDtype
     }
 
 
+def compiler_options(cfg: ModelConfig, backend: str | None = None) -> dict[str, Any] | None:
+    """XLA options the train step needs on `backend` (default: the default backend).
+
+    XLA:CPU's default scheduler runs rematerialised forward work as early as its inputs
+    allow, i.e. in the forward pass, which undoes the saving; its memory-optimised scheduler
+    keeps recomputation next to its use in the backward pass.
+    """
+    if (backend or jax.default_backend()) == "cpu" and cfg.remat != "none":
+        return {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}
+    return None
+
+
 def build_step(config: Any, mesh: Mesh, total_steps: int | None = None):
     """(jitted step, tx, abstract state, state shardings) exactly as the trainer builds them."""
     cfg = ModelConfig.from_dict(config.model)
@@ -76,6 +88,7 @@ def build_step(config: Any, mesh: Mesh, total_steps: int | None = None):
         in_shardings=(state_shardings, sharding.batch_sharding(mesh)),
         out_shardings=(state_shardings, sharding.replicated(mesh)),
         donate_argnums=(0,),
+        compiler_options=compiler_options(cfg),
     )
     return step_fn, tx, abstract_state, state_shardings
 
@@ -130,3 +143,68 @@ def _host_available() -> int | None:
         return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     except (ValueError, OSError):
         return None
+
+
+class MemoryBudgetError(RuntimeError):
+    """A train step does not fit in device memory; the message names the numbers and knobs."""
+
+
+# Leave this share of the device for the runtime, fragmentation and the data pipeline.
+HEADROOM = 0.9
+
+
+def knobs(config: Any, n_devices: int) -> str:
+    """What lowers per-device memory, largest effect first, as command-line overrides."""
+    remat = config.model.get("remat", "none")
+    fsdp = int(config.mesh.get("fsdp", 1))
+    images = int(config.data.global_batch_size) * int(config.data.num_copies)
+    lines = []
+    if remat != "blocks":
+        lines.append(
+            f"rematerialisation: --config.model.remat=blocks (now {remat!r}; 'attention' "
+            "keeps everything but the attention matrices)"
+        )
+    lines.append(
+        f"per-device batch: {images} images over {n_devices} devices; raise "
+        f"--config.grad_accum_steps (now {config.grad_accum_steps}) or lower "
+        f"--config.data.global_batch_size (now {config.data.global_batch_size} samples)"
+    )
+    lines.append(
+        f"FSDP: shard params and optimiser state over more devices, --config.mesh.fsdp=N "
+        f"(now {fsdp}; N must divide the {n_devices} devices)"
+    )
+    lines.append(
+        "smaller shapes: --config.data.shape.pixels_max / pixels_min (official 200000-400000), "
+        "or explicit --config.data.shape.buckets"
+    )
+    return "\n".join(f"  {i + 1}. {line}" for i, line in enumerate(lines))
+
+
+def preflight(config: Any, mesh: Mesh, shape: tuple[int, int]) -> tuple[Any, str]:
+    """Compile the step at `shape` (the policy's largest) and check it fits one device.
+
+    Returns (compiled step, the estimate line); raises MemoryBudgetError when it cannot fit.
+    """
+    images = int(config.data.global_batch_size) * int(config.data.num_copies)
+    n_dev = mesh.devices.size
+    compiled, mem = compile_step(config, mesh, shape, images)
+    limit, source = device_memory()
+    per_dev = images / n_dev / int(config.grad_accum_steps)
+    line = (
+        f"memory preflight at the largest shape {shape[0]}x{shape[1]} ({per_dev:g} images per "
+        f"device per micro-batch): {mem.describe()}"
+    )
+    if limit is not None:
+        line += f"; the device has {limit / GiB:.1f} GiB ({source})"
+        if mem.peak > HEADROOM * limit:
+            raise MemoryBudgetError(
+                f"the train step does not fit: {line}.\nWays to make it fit:\n"
+                + knobs(config, n_dev)
+            )
+    return compiled, line
+
+
+def is_out_of_memory(err: BaseException) -> bool:
+    """Whether an exception from XLA is an allocation failure."""
+    text = str(err)
+    return "RESOURCE_EXHAUSTED" in text or "Out of memory" in text or "out of memory" in text
