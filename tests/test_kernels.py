@@ -126,3 +126,25 @@ def test_remat_keeps_official_gradients(tiny_a, grad_case, remat):
     worst = max(errs, key=errs.get)
     print(f"\nremat={remat}: worst gradient {worst} {errs[worst]:.1e}")
     assert errs[worst] < 1e-4
+
+
+def test_depthwise_custom_vjp_equals_autodiff():
+    """The depthwise kernel's hand-written backward equals autodiff of its forward."""
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.standard_normal((2, 9, 11, 5)), jnp.float32)
+    kernel = jnp.asarray(rng.standard_normal((7, 7, 5)), jnp.float32)
+    g = jnp.asarray(rng.standard_normal((2, 9, 11, 5)), jnp.float32)
+    _, vjp_ours = jax.vjp(layers._depthwise_shifts, x, kernel)
+    _, vjp_auto = jax.vjp(layers._shift_sum, x, kernel)
+    for ours, auto in zip(vjp_ours(g), vjp_auto(g)):
+        np.testing.assert_allclose(ours, auto, rtol=1e-5, atol=1e-5)
+    # And the forward is the grouped convolution it stands for.
+    ref = jax.lax.conv_general_dilated(
+        x,
+        kernel[:, :, None, :],
+        (1, 1),
+        ((3, 3), (3, 3)),
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        feature_group_count=5,
+    )
+    np.testing.assert_allclose(layers._depthwise_shifts(x, kernel), ref, rtol=1e-5, atol=1e-5)

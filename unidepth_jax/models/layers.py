@@ -345,15 +345,57 @@ def depthwise_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array, policy: Pol
         return out + bias
     if policy.depthwise != "shifts":
         raise ValueError(f"unknown depthwise kernel {policy.depthwise!r}")
-    # k*k shifted multiply-adds in float32 (exact in both precisions): one fused loop.
+    return _depthwise_shifts(x, kernel[:, :, 0, :]) + bias
+
+
+def _shift_sum(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """sum_ij pad(x)[:, i:i+h, j:j+w] * kernel[i, j]: k*k multiply-adds in one fused loop."""
+    k = kernel.shape[0]
+    p = k // 2
     h, w = x.shape[1:3]
     xp = jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0)))
-    out = xp[:, :h, :w, :] * kernel[0, 0, 0]
+    out = xp[:, :h, :w, :] * kernel[0, 0]
     for i in range(k):
         for j in range(k):
             if i or j:
-                out = out + xp[:, i : i + h, j : j + w, :] * kernel[i, j, 0]
-    return out + bias
+                out = out + xp[:, i : i + h, j : j + w, :] * kernel[i, j]
+    return out
+
+
+@jax.custom_vjp
+def _depthwise_shifts(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """Depthwise correlation of NHWC `x` with a (k, k, C) kernel, zero padding k//2.
+
+    Float32 in both precisions (it is memory-bound). The custom VJP keeps only (x, kernel)
+    for the backward pass; autodiff of the k*k shifts would keep k*k shifted copies of the
+    padded map (ViT-S train step at 462x616: ~3 GiB of a 8.5 GiB peak).
+    """
+    return _shift_sum(x.astype(jnp.float32), kernel.astype(jnp.float32))
+
+
+def _depthwise_fwd(x, kernel):
+    return _depthwise_shifts(x, kernel), (x, kernel)
+
+
+def _depthwise_bwd(res, g):
+    x, kernel = res
+    k = kernel.shape[0]
+    p = k // 2
+    h, w = x.shape[1:3]
+    g = g.astype(jnp.float32)
+    # d/dx of a correlation is the correlation of g with the flipped kernel.
+    dx = _shift_sum(g, kernel[::-1, ::-1].astype(jnp.float32))
+    xp = jnp.pad(x.astype(jnp.float32), ((0, 0), (p, p), (p, p), (0, 0)))
+    taps = [
+        jnp.sum(xp[:, i : i + h, j : j + w, :] * g, axis=(0, 1, 2))
+        for i in range(k)
+        for j in range(k)
+    ]
+    dk = jnp.stack(taps).reshape(kernel.shape)
+    return dx.astype(x.dtype), dk.astype(kernel.dtype)
+
+
+_depthwise_shifts.defvjp(_depthwise_fwd, _depthwise_bwd)
 
 
 class DepthwiseConv(nn.Module):
