@@ -15,7 +15,7 @@ from absl import app, flags
 from absl import logging as absl_logging
 from ml_collections import config_flags
 
-from unidepth_jax import compile_cache, evaluation
+from unidepth_jax import compilation, evaluation
 from unidepth_jax.data import pipeline
 from unidepth_jax.data.config import dataset_entry, default_data_config
 from unidepth_jax.inference import UniDepthV1
@@ -53,7 +53,7 @@ def main(argv: list[str]) -> None:
     """Entry point."""
     del argv
     absl_logging.set_verbosity(absl_logging.WARNING)
-    compile_cache.enable(_CACHE.value)
+    compilation.enable_cache(_CACHE.value)
     data_cfg = _CONFIG.value.data if _CONFIG.value is not None else default_data_config()
     entries = {e["name"]: e for e in data_cfg.eval_datasets}
     chosen = {}

@@ -13,7 +13,7 @@ from absl import app, flags
 from absl import logging as absl_logging
 from ml_collections import config_flags
 
-from unidepth_jax import compile_cache
+from unidepth_jax import compilation
 from unidepth_jax.train.trainer import train_and_evaluate
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file.")
@@ -32,7 +32,7 @@ def main(argv: list[str]) -> None:
     del argv
     # Orbax logs every save at INFO through absl; keep the console for the progress bar.
     absl_logging.set_verbosity(absl_logging.WARNING)
-    compile_cache.enable(_CACHE.value)
+    compilation.enable_cache(_CACHE.value)
     logging.getLogger("unidepth_jax").setLevel(logging.INFO)
     train_and_evaluate(_CONFIG.value, _WORKDIR.value)
 

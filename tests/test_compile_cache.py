@@ -65,19 +65,19 @@ def test_environment_variable_and_off(tmp_path):
 
 
 def test_explicit_choice_wins_over_later_defaults(tmp_path, monkeypatch):
-    from unidepth_jax import compile_cache
+    from unidepth_jax import compilation
 
-    monkeypatch.setattr(compile_cache, "_explicit", [])
+    monkeypatch.setattr(compilation, "_explicit", [])
     monkeypatch.delenv("UNIDEPTH_JAX_CACHE", raising=False)
     import jax
 
     before = jax.config.jax_compilation_cache_dir
     try:
-        assert compile_cache.enable("off") is None
+        assert compilation.enable_cache("off") is None
         # A library call asking for "the default" after the user said off stays off.
-        assert compile_cache.enable(None) is None
-        assert compile_cache.enable(tmp_path / "c") == tmp_path / "c"
+        assert compilation.enable_cache(None) is None
+        assert compilation.enable_cache(tmp_path / "c") == tmp_path / "c"
         assert jax.config.jax_compilation_cache_dir == str(tmp_path / "c")
-        assert compile_cache.enable(None) == tmp_path / "c"
+        assert compilation.enable_cache(None) == tmp_path / "c"
     finally:
         jax.config.update("jax_compilation_cache_dir", before)

@@ -196,9 +196,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         a = parser.parse_args(argv)
     except SystemExit as e:  # argparse: 2 on bad usage, 0 for --help
         return int(e.code or 0)
-    from unidepth_jax import compile_cache
+    from unidepth_jax import compilation
 
-    compile_cache.enable(a.compile_cache)
+    compilation.enable_cache(a.compile_cache)
     try:
         return COMMANDS[a.command][2](a)
     except UsageError as e:

@@ -140,7 +140,10 @@ def infer_core(
 @functools.lru_cache(maxsize=16)
 def build_infer_fn(cfg: ModelConfig):
     """Jitted `infer_fn(params, rgb (B,H0,W0,3), intrinsics None | (B,3,3)) -> dict` for `cfg`."""
-    return jax.jit(functools.partial(infer_core, cfg=cfg))
+    from unidepth_jax import compilation
+
+    options = compilation.xla_options(cfg.kernels)
+    return jax.jit(functools.partial(infer_core, cfg=cfg), compiler_options=options)
 
 
 def check_image(rgb: Any) -> np.ndarray:
@@ -191,13 +194,12 @@ class UniDepthV1:
 
         `sharding` and `dtype` place and cast the params as they are read (see
         `checkpoints.load`). `compile_cache` is a directory or "off" for the persistent
-        compilation cache (default on, see `unidepth_jax.compile_cache`). Keyword overrides
+        compilation cache (default on, see `unidepth_jax.compilation`). Keyword overrides
         replace ModelConfig fields (e.g. `quirk_points_network_k=True`).
         """
-        from unidepth_jax import checkpoints
-        from unidepth_jax import compile_cache as cache
+        from unidepth_jax import checkpoints, compilation
 
-        cache.enable(compile_cache)
+        compilation.enable_cache(compile_cache)
 
         cfg, params = checkpoints.load(path, sharding=sharding, dtype=dtype, ema=ema)
         if overrides:

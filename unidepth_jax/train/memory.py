@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 from jax.sharding import Mesh
 
+from unidepth_jax import compilation
 from unidepth_jax.config import ModelConfig
 from unidepth_jax.models.unidepth import init_params
 from unidepth_jax.train import optim, sharding
@@ -62,18 +63,6 @@ def abstract_batch(images: int, hw: tuple[int, int]) -> dict[str, jax.ShapeDtype
     }
 
 
-def compiler_options(cfg: ModelConfig, backend: str | None = None) -> dict[str, Any] | None:
-    """XLA options the train step needs on `backend` (default: the default backend).
-
-    XLA:CPU's default scheduler runs rematerialised forward work as early as its inputs
-    allow, i.e. in the forward pass, which undoes the saving; its memory-optimised scheduler
-    keeps recomputation next to its use in the backward pass.
-    """
-    if (backend or jax.default_backend()) == "cpu" and cfg.remat != "none":
-        return {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}
-    return None
-
-
 def build_step(config: Any, mesh: Mesh, total_steps: int | None = None):
     """(jitted step, tx, abstract state, state shardings) exactly as the trainer builds them."""
     cfg = ModelConfig.from_dict(config.model)
@@ -88,7 +77,7 @@ def build_step(config: Any, mesh: Mesh, total_steps: int | None = None):
         in_shardings=(state_shardings, sharding.batch_sharding(mesh)),
         out_shardings=(state_shardings, sharding.replicated(mesh)),
         donate_argnums=(0,),
-        compiler_options=compiler_options(cfg),
+        compiler_options=compilation.xla_options(cfg.kernels, cfg.remat),
     )
     return step_fn, tx, abstract_state, state_shardings
 

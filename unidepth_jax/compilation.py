@@ -1,4 +1,9 @@
-"""JAX's persistent compilation cache, on by default for the project's entry points.
+"""How the project compiles: per-backend XLA options, and the persistent compilation cache.
+
+XLA options (`xla_options`) are passed per jitted function (`jax.jit(compiler_options=)`),
+never through the process-wide XLA_FLAGS, and only on the backend they are tuned for.
+
+The persistent compilation cache is on by default for the project's entry points.
 
 Compiling the network is most of a one-photo run on CPU (ViT-L: seconds of XLA work); with
 the cache on, the second run of the same command loads the compiled program from disk. The
@@ -37,7 +42,7 @@ def default_dir() -> Path:
     return Path(base) / "unidepth_jax" / "xla"
 
 
-def enable(path: str | os.PathLike | None = None) -> Path | None:
+def enable_cache(path: str | os.PathLike | None = None) -> Path | None:
     """Turn the persistent compilation cache on; returns its directory, or None when off.
 
     `path` None means "the default": the environment variable, JAX's own setting or the
@@ -72,3 +77,30 @@ def enable(path: str | os.PathLike | None = None) -> Path | None:
     if path is not None:
         _explicit.append(target)
     return target
+
+
+# XLA:CPU's YNNPACK fusions absorb element-wise producers of a matmul (e.g. the 49 shifted
+# taps of a depthwise conv before LayerNorm -> Linear) and then need each producer as its own
+# buffer; restricting them to plain dots and convolutions lets XLA fuse those producers.
+_CPU_INFERENCE = {
+    "xla_cpu_experimental_ynn_fusion_type": (
+        "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT,LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION"
+    ),
+}
+# XLA:CPU's default scheduler runs rematerialised forward work as early as its inputs allow,
+# i.e. in the forward pass, which undoes the memory saving; the memory-optimised scheduler
+# keeps recomputation next to its use in the backward pass.
+_CPU_REMAT = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}
+
+
+def xla_options(
+    kernels: str = "auto", remat: str = "none", backend: str | None = None
+) -> dict[str, str] | None:
+    """Compiler options for a network function with these ModelConfig settings on `backend`."""
+    backend = backend or jax.default_backend()
+    if backend != "cpu" or kernels not in ("auto", "cpu"):
+        return None
+    opts = dict(_CPU_INFERENCE)
+    if remat != "none":
+        opts.update(_CPU_REMAT)
+    return opts
