@@ -11,6 +11,27 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+from hypothesis import HealthCheck, settings  # noqa: E402
+
+# Bad-input property tests (tests/test_fuzz_*.py, helpers in tests/_fuzz.py). "ci", the
+# default, is fast and reproducible: few examples per property, derandomized (the same
+# inputs every run) and no example database. `--hypothesis-profile=long` tries 25x as many,
+# drawn at random: the longer run of tests/README.md.
+settings.register_profile(
+    "ci",
+    max_examples=10,
+    derandomize=True,
+    database=None,
+    deadline=None,
+    print_blob=True,
+    suppress_health_check=[
+        HealthCheck.too_slow,
+        HealthCheck.function_scoped_fixture,
+        HealthCheck.data_too_large,
+    ],
+)
+settings.register_profile("long", settings.get_profile("ci"), max_examples=250, derandomize=False)
+settings.load_profile("ci")
 
 FIXTURES = Path(__file__).parent / "fixtures"
 DATA = Path(__file__).parent / "data"

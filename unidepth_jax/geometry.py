@@ -169,14 +169,33 @@ def backproject(K: jax.Array, depth: jax.Array) -> jax.Array:
     return spherical_zbuffer_to_euclidean(angles, depth)
 
 
-def check_intrinsics(K: np.ndarray, name: str = "intrinsics") -> np.ndarray:
-    """Validate pinhole matrices (3, 3) or (B, 3, 3) on the host; raise a clear ValueError."""
-    K = np.asarray(K)
+# Largest |u - cx| / fx (and |v - cy| / fy) over an image's pixels, i.e. rays up to 89.94
+# degrees off the optical axis: beyond it the float32 angle route from rays to points
+# (`spherical_zbuffer_to_euclidean`) loses all precision.
+MAX_RAY_SLOPE = 1e3
+
+
+def check_intrinsics(
+    K: np.ndarray, name: str = "intrinsics", hw: tuple[int, int] | None = None
+) -> np.ndarray:
+    """Validate pinhole matrices (3, 3) or (B, 3, 3) on the host; raise a clear ValueError.
+
+    A pinhole K is [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]: only those four numbers are read
+    (REFERENCE 3), so skew or another last row would be silently dropped and are refused.
+    Entries are bounded so that the float32 rays stay finite; with the image size `hw`, every
+    pixel's ray must lie within `MAX_RAY_SLOPE` of the axis.
+    """
+    try:
+        K = np.asarray(K)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{name} are not a numeric array: {e}") from None
+    if K.dtype.kind not in "biuf":
+        raise ValueError(f"{name} must be real numbers, got dtype {K.dtype}")
     if K.ndim not in (2, 3) or K.shape[-2:] != (3, 3):
         raise ValueError(f"{name} must have shape (3, 3) or (B, 3, 3), got {K.shape}")
-    if not np.all(np.isfinite(K)):
-        raise ValueError(f"{name} contain NaN or Inf: {K.tolist()}")
     Kb = K.reshape(-1, 3, 3).astype(np.float64)
+    if not np.all(np.isfinite(Kb)):
+        raise ValueError(f"{name} contain NaN or Inf: {K.tolist()}")
     f = np.stack([Kb[:, 0, 0], Kb[:, 1, 1]], -1)
     if np.any(f <= 0):
         raise ValueError(
@@ -186,6 +205,29 @@ def check_intrinsics(K: np.ndarray, name: str = "intrinsics") -> np.ndarray:
     det = np.linalg.det(Kb)
     if np.any(np.abs(det) < 1e-12):
         raise ValueError(f"{name} are singular (det={det.tolist()})")
+    if np.any(f < 1e-6) or np.any(np.abs(Kb) > 1e12):
+        raise ValueError(
+            f"{name} are out of range (need fx, fy >= 1e-6 and |entries| <= 1e12 pixels), "
+            f"got {K.tolist()}"
+        )
+    zero = np.abs(Kb[:, [0, 1, 2, 2], [1, 0, 0, 1]])
+    if np.any(zero > 1e-6 * f.max(-1, keepdims=True)) or not np.allclose(Kb[:, 2, 2], 1.0):
+        raise ValueError(
+            f"{name} must be pinhole matrices [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (skew and "
+            f"other last rows are not modelled), got {K.tolist()}"
+        )
+    if hw is not None:
+        h, w = hw
+        fx, fy, cx, cy = Kb[:, 0, 0], Kb[:, 1, 1], Kb[:, 0, 2], Kb[:, 1, 2]
+        sx = np.maximum(np.abs(0.5 - cx), np.abs(w - 0.5 - cx)) / fx
+        sy = np.maximum(np.abs(0.5 - cy), np.abs(h - 0.5 - cy)) / fy
+        if np.any(np.maximum(sx, sy) > MAX_RAY_SLOPE):
+            raise ValueError(
+                f"{name} put pixels of the {h}x{w} image more than 89.9 degrees off the optical "
+                f"axis (|u - cx| / fx up to {float(np.max(np.maximum(sx, sy))):.3g}): the "
+                f"principal point is far outside the image or the focal length is tiny; "
+                f"got {K.tolist()}"
+            )
     return K.astype(np.float32)
 
 

@@ -43,8 +43,12 @@ class Letterbox:
         """Aspect-preserving fit with the official rounding (ceil(x - 0.5)) and pad split."""
         h0, w0 = image_hw
         h, w = net_hw
+        if min(h0, w0) < 1:
+            raise ValueError(f"image size {h0}x{w0} is empty")
         ratio = h / h0 if w / h > w0 / h0 else w / w0
-        rh, rw = math.ceil(h0 * ratio - 0.5), math.ceil(w0 * ratio - 0.5)
+        # At least one row and column: a 2x3000 strip would round to 0 rows (issue 16).
+        rh = max(1, math.ceil(h0 * ratio - 0.5))
+        rw = max(1, math.ceil(w0 * ratio - 0.5))
         top, left = (h - rh) // 2, (w - rw) // 2
         return Letterbox(ratio, (rh, rw), left, w - rw - left, top, h - rh - top)
 
@@ -140,12 +144,23 @@ def build_infer_fn(cfg: ModelConfig):
 
 
 def check_image(rgb: Any) -> np.ndarray:
-    """Validate an HWC / BHWC image batch on the host and return it as (B, H, W, 3)."""
-    arr = np.asarray(rgb)
+    """Validate an HWC / BHWC image batch on the host and return it as (B, H, W, 3).
+
+    Floats come back as float32 (what the network computes in anyway), so float16/64 input
+    shares the float32 compile.
+    """
+    try:
+        arr = np.asarray(rgb)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"rgb is not an array ({type(rgb).__name__}): {e}") from None
     if arr.dtype == object or not (arr.dtype == np.uint8 or np.issubdtype(arr.dtype, np.floating)):
-        raise ValueError(
-            f"rgb must be uint8 or float, got dtype {arr.dtype}; convert e.g. with "
+        hint = (
             "`rgb.astype(np.float32) / 65535` for 16-bit images"
+            if arr.dtype == np.uint16
+            else "`rgb.astype(np.uint8)` for 8-bit values, or to float32"
+        )
+        raise ValueError(
+            f"rgb must be uint8 or float, got dtype {arr.dtype}; convert e.g. with {hint}"
         )
     if arr.ndim == 3:
         arr = arr[None]
@@ -160,8 +175,11 @@ def check_image(rgb: Any) -> np.ndarray:
         raise ValueError(f"rgb must have 3 channels in the last axis, got shape {arr.shape}{hint}")
     if min(arr.shape[:3]) == 0:
         raise ValueError(f"rgb is empty: shape {arr.shape}")
-    if arr.dtype != np.uint8 and not np.all(np.isfinite(arr)):
-        raise ValueError("rgb contains NaN or Inf values")
+    if arr.dtype != np.uint8:
+        with np.errstate(over="ignore"):  # overflow is reported below
+            arr = arr.astype(np.float32)
+        if not np.all(np.isfinite(arr)):
+            raise ValueError("rgb contains NaN or Inf values (or floats beyond float32's range)")
     return arr
 
 
@@ -201,7 +219,7 @@ class UniDepthV1:
         x = check_image(rgb)
         K = None
         if intrinsics is not None:
-            K = geometry.check_intrinsics(intrinsics)
+            K = geometry.check_intrinsics(intrinsics, hw=x.shape[1:3])
             if K.ndim == 2:
                 K = np.broadcast_to(K, (x.shape[0], 3, 3))
             if K.shape[0] != x.shape[0]:
