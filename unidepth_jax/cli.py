@@ -40,11 +40,12 @@ def _positive(text: str) -> int:
 
 
 def _load_model(ckpt: str):
+    from unidepth_jax.checkpoints import HubDownloadError, MissingDependencyError
     from unidepth_jax.inference import UniDepthV1
 
     try:
         return UniDepthV1.from_pretrained(ckpt)
-    except (FileNotFoundError, ValueError) as e:
+    except (OSError, ValueError, HubDownloadError, MissingDependencyError) as e:
         raise UsageError(f"--ckpt {ckpt}: {e}") from e
 
 
@@ -96,6 +97,10 @@ def run_predict(a: argparse.Namespace) -> int:
     files, missing = predict.expand_inputs(a.inputs, a.recursive)
     if not files:
         raise UsageError(f"no input files found in {' '.join(missing) or a.inputs}")
+    try:
+        predict.prepare_out_dir(a.out)
+    except ValueError as e:
+        raise UsageError(str(e)) from e
     model = _load_model(a.ckpt)
     if a.batch is None:
         import jax

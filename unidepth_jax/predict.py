@@ -34,6 +34,7 @@ import dataclasses
 import functools
 import glob
 import json
+import os
 import re
 import threading
 import time
@@ -53,6 +54,8 @@ IMAGE_EXTENSIONS = frozenset(
     ".png .jpg .jpeg .jpe .bmp .dib .tif .tiff .webp .ppm .pgm .pnm .pbm .jp2 .ras .sr".split()
 )
 SUMMARY_NAME = "predict_summary"
+# What `write_outputs` writes per image: `<name><suffix>`.
+OUTPUT_SUFFIXES = ("_depth_mm.png", "_depth.npy", "_depth_color.png", ".ply", ".json")
 FRAME = "camera frame, metres: x right, y down, z forward; pixel centres at (u + 0.5, v + 0.5)"
 
 
@@ -95,19 +98,28 @@ def read_image(path: str | Path) -> np.ndarray:
     """Decode an image file to (H, W, 3) RGB float32 in [0, 1], EXIF orientation applied."""
     path = Path(path)
     try:
-        data = np.fromfile(path, np.uint8)
+        # Not np.fromfile: it reports a read error (EIO, EINVAL) as an empty file.
+        data = np.frombuffer(path.read_bytes(), np.uint8)
     except OSError as e:
         raise ImageReadError(f"cannot read file: {e.strerror or e}") from e
     if data.size == 0:
         raise ImageReadError("empty file")
     # ANYDEPTH keeps 16 bits; ANYCOLOR keeps gray as gray and drops alpha. Unlike
     # IMREAD_UNCHANGED, these flags let cv2 apply the EXIF orientation.
-    img = cv2.imdecode(data, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR)
+    try:
+        img = cv2.imdecode(data, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR)
+    except cv2.error as e:  # e.g. a header claiming more than cv2's 2^30 pixel limit
+        raise ImageReadError(f"not a decodable image ({_cv2_reason(e)})") from None
     if img is None:
         raise ImageReadError("not a decodable image (cv2 could not read it)")
     if img.ndim == 3 and img.shape[-1] >= 3:
         img = img[..., 2::-1]  # BGR -> RGB
     return as_rgb_float(img)
+
+
+def _cv2_reason(e: Exception) -> str:
+    """The last line of a cv2.error: its assertion, without the C++ source location."""
+    return str(e).strip().splitlines()[-1].split(") ")[-1][:200]
 
 
 def to_uint8(rgb: np.ndarray) -> np.ndarray:
@@ -257,10 +269,10 @@ class Predictor:
     def prepare(self, rgb: np.ndarray, intrinsics: np.ndarray | None = None) -> Prepared:
         """Host preprocessing of one RGB image (any layout `as_rgb_float` takes); thread-safe."""
         rgb = as_rgb_float(rgb)
-        K = None if intrinsics is None else geometry.check_intrinsics(intrinsics)
+        hw = (int(rgb.shape[0]), int(rgb.shape[1]))
+        K = None if intrinsics is None else geometry.check_intrinsics(intrinsics, hw=hw)
         if K is not None and K.shape != (3, 3):
             raise ValueError(f"intrinsics for one image must be (3, 3), got {K.shape}")
-        hw = (int(rgb.shape[0]), int(rgb.shape[1]))
         if self.exact:
             return Prepared(rgb, hw, None, K)
         x, box = letterbox_image(rgb, self.net_hw)
@@ -340,6 +352,14 @@ def predict_images(
 # ---------------------------------------------------------------------------------------
 
 
+def _exists_as(p: Path, kind: str) -> bool:
+    """p.is_file() / p.is_dir(), False instead of OSError (e.g. a name longer than NAME_MAX)."""
+    try:
+        return p.is_file() if kind == "file" else p.is_dir()
+    except OSError:
+        return False
+
+
 def expand_inputs(
     inputs: Iterable[str | Path], recursive: bool = False
 ) -> tuple[list[Path], list[str]]:
@@ -354,16 +374,16 @@ def expand_inputs(
 
     for spec in inputs:
         p = Path(spec)
-        if p.is_file():
+        if _exists_as(p, "file"):
             add(p)
-        elif p.is_dir():
+        elif _exists_as(p, "dir"):
             found = p.rglob("*") if recursive else p.iterdir()
             for f in sorted(found):
                 if f.is_file() and f.suffix.lower() in IMAGE_EXTENSIONS:
                     add(f)
         else:
             matches = sorted(glob.glob(str(spec), recursive=True))
-            matched = [Path(m) for m in matches if Path(m).is_file()]
+            matched = [Path(m) for m in matches if _exists_as(Path(m), "file")]
             if not matched:
                 missing.append(str(spec))
             for f in matched:
@@ -371,13 +391,20 @@ def expand_inputs(
     return files, missing
 
 
-def unique_names(paths: Sequence[Path], reserved: Iterable[str] = ()) -> list[str]:
-    """Output name per path: its stem, with `_2`, `_3`... for stems seen before."""
+def unique_names(
+    paths: Sequence[Path], reserved: Iterable[str] = (), taken: Iterable[str] = ()
+) -> list[str]:
+    """Output name per path: its stem, with `_2`, `_3`... for stems seen before.
+
+    `taken` are file names in the output folder that no output may overwrite (the inputs,
+    when reading from and writing to one folder).
+    """
     used = set(reserved)
+    taken = set(taken)
     out = []
     for p in paths:
         name, k = p.stem, 1
-        while name in used:
+        while name in used or any(f"{name}{s}" in taken for s in OUTPUT_SUFFIXES):
             k += 1
             name = f"{p.stem}_{k}"
         used.add(name)
@@ -385,8 +412,19 @@ def unique_names(paths: Sequence[Path], reserved: Iterable[str] = ()) -> list[st
     return out
 
 
+def _inputs_in(files: Sequence[Path], out_dir: Path) -> set[str]:
+    """Names of the input files that lie in `out_dir` itself."""
+    out = out_dir.resolve()
+    return {f.name for f in files if f.resolve().parent == out}
+
+
 def _k_from_values(v: Any, where: str) -> np.ndarray:
-    a = np.asarray(v, dtype=np.float64)
+    if isinstance(v, np.ndarray) and v.dtype.kind not in "iuf":  # complex would drop .imag
+        raise ValueError(f"{where}: expected real numbers, got an array of dtype {v.dtype}")
+    try:
+        a = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError) as e:
+        raise ValueError(f"{where}: expected numbers (a 3x3 matrix or fx,fy,cx,cy): {e}") from None
     if a.size == 9:
         a = a.reshape(3, 3)
     elif a.size == 4:
@@ -411,7 +449,7 @@ def parse_intrinsics(spec: str | Path | None) -> IntrinsicsLookup:
         return lambda _p: None
     s = str(spec)
     path = Path(s)
-    if not path.is_file():
+    if not _exists_as(path, "file"):
         parts = s.split(",")
         if len(parts) == 4:
             try:
@@ -422,14 +460,31 @@ def parse_intrinsics(spec: str | Path | None) -> IntrinsicsLookup:
                 K = _k_from_values(vals, "fx,fy,cx,cy")
                 return lambda _p: K
         raise ValueError(f"--intrinsics {s!r} is neither a file nor four numbers fx,fy,cx,cy")
+    try:
+        return _intrinsics_file(path, s)
+    except (OSError, EOFError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        # Decoding errors of np.load / json carry no file name; these do.
+        raise ValueError(f"--intrinsics {s}: cannot read the file ({type(e).__name__}: {e})") from e
+
+
+def _intrinsics_file(path: Path, s: str) -> IntrinsicsLookup:
     suffix = path.suffix.lower()
     if suffix == ".npy":
-        K = _k_from_values(np.load(path), s)
+        try:
+            data = np.load(path, allow_pickle=False)
+        except ValueError as e:
+            raise ValueError(f"--intrinsics {s}: not a numeric .npy file ({e})") from None
+        if not isinstance(data, np.ndarray):  # an .npz archive under a .npy name
+            raise ValueError(f"--intrinsics {s}: an .npz archive, expected one 3x3 array")
+        K = _k_from_values(data, s)
         return lambda _p: K
     if suffix == ".json":
         data = json.loads(path.read_text())
         if isinstance(data, dict) and not {"fx", "fy", "cx", "cy"} <= set(data):
-            table = {str(k): _k_from_values(_json_k(v), f"{s}[{k!r}]") for k, v in data.items()}
+            table = {
+                str(k): _k_from_values(_json_k(v, f"{s}[{k!r}]"), f"{s}[{k!r}]")
+                for k, v in data.items()
+            }
 
             def lookup(p: Path) -> np.ndarray | None:
                 for key in (str(p), str(p.resolve()), p.name, p.stem):
@@ -439,7 +494,7 @@ def parse_intrinsics(spec: str | Path | None) -> IntrinsicsLookup:
 
             lookup.table = table  # type: ignore[attr-defined]
             return lookup
-        K = _k_from_values(_json_k(data), s)
+        K = _k_from_values(_json_k(data, s), s)
         return lambda _p: K
     try:
         vals = [float(v) for v in path.read_text().replace(",", " ").split()]
@@ -449,12 +504,12 @@ def parse_intrinsics(spec: str | Path | None) -> IntrinsicsLookup:
     return lambda _p: K
 
 
-def _json_k(v: Any) -> Any:
+def _json_k(v: Any, where: str) -> Any:
     if isinstance(v, dict):
         try:
             return [v["fx"], v["fy"], v["cx"], v["cy"]]
         except KeyError as e:
-            raise ValueError(f"intrinsics entry {v} lacks {e}") from e
+            raise ValueError(f"{where}: intrinsics entry {v} lacks {e}") from e
     return v
 
 
@@ -491,7 +546,11 @@ def write_ply(
     for i, c in enumerate(("red", "green", "blue")):
         v[c] = colors[:, i]
     header = ["ply", "format binary_little_endian 1.0"]
-    header += [f"comment {c}" for c in comments]
+    # The header is ASCII lines: escape other characters (file names) and line breaks.
+    header += [
+        "comment " + " ".join(display(c).encode("ascii", "backslashreplace").decode().split())
+        for c in comments
+    ]
     header += [
         f"element vertex {len(v)}",
         "property float x",
@@ -607,9 +666,32 @@ def compact_json(obj: Any) -> str:
     return re.sub(r"\[([^\[\]{}\"]*)\]", lambda m: "[" + " ".join(m.group(1).split()) + "]", text)
 
 
+def prepare_out_dir(out_dir: str | Path) -> Path:
+    """Create the output folder if missing and check that files can be written into it."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"output folder {out} exists and is not a folder; choose another --out")
+    probe = out / f".unidepth-write-test-{os.getpid()}-{threading.get_ident()}"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise ValueError(f"output folder {out} is not writable: {e.strerror or e}") from None
+    return out
+
+
 def _imwrite(path: Path, img: np.ndarray) -> None:
-    if not cv2.imwrite(str(path), img):
-        raise OSError(f"cv2 could not write {path}")
+    # Encode in memory: cv2's own file functions crash on non-UTF-8 names (issue 16).
+    ok, buf = cv2.imencode(path.suffix, img)
+    if not ok:
+        raise OSError(f"cv2 could not encode {display(path)}")
+    path.write_bytes(buf.tobytes())
+
+
+def display(path: Any) -> str:
+    """A path as printable text: bytes of non-UTF-8 names as \\xNN escapes."""
+    return str(path).encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
 
 
 # ---------------------------------------------------------------------------------------
@@ -647,11 +729,11 @@ class Summary:
             f"{self.seconds:.2f} s, {self.images_per_s:.2f} images/s",
             f"{self.compiles} compile(s) ({self.compile_s:.1f} s in batches that compiled); "
             f"device shapes: {', '.join(self.device_shapes) or 'none'}",
-            f"outputs in {self.out_dir}",
+            f"outputs in {display(self.out_dir)}",
         ]
         if self.failures:
             lines.append("failed:")
-            lines += [f"  {p}: {why}" for p, why in self.failures]
+            lines += [f"  {display(p)}: {display(why)}" for p, why in self.failures]
         return "\n".join(lines)
 
     def to_dict(self) -> dict[str, Any]:
@@ -688,9 +770,8 @@ def predict_files(
     if ply_stride < 1:
         raise ValueError(f"ply_stride must be >= 1, got {ply_stride}")
     files, missing = expand_inputs(inputs, recursive)
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    names = unique_names(files, reserved=[SUMMARY_NAME])
+    out_dir = prepare_out_dir(out_dir)
+    names = unique_names(files, reserved=[SUMMARY_NAME], taken=_inputs_in(files, out_dir))
     failures: list[tuple[str, str]] = [(m, "no such file or no match") for m in missing]
     t_start = time.perf_counter()
     Ks = [lookup(p) for p in files]
