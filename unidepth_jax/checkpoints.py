@@ -23,6 +23,7 @@ need torch and are unpickled with `weights_only=True`.
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import struct
@@ -94,7 +95,7 @@ class SafetensorsTensor:
         self._start, self._nbytes = start, end - start
 
     def __getitem__(self, index: Any) -> np.ndarray:
-        count = int(np.prod(self.shape, dtype=np.int64))
+        count = math.prod(self.shape)  # Python ints: no int64 wrap-around
         if count * self.dtype.itemsize != self._nbytes:
             raise CheckpointError(
                 f"{self.path}: tensor {self.key} has {self._nbytes} bytes, "
@@ -128,21 +129,41 @@ def read_safetensors(path: str | Path) -> dict[str, SafetensorsTensor]:
             raise CheckpointError(f"{path} is not a safetensors file (bad header length)")
         try:
             header = json.loads(f.read(n))
-        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
             raise CheckpointError(f"{path} is not a safetensors file: {e}") from None
+    if not isinstance(header, dict):
+        raise CheckpointError(f"{path} is not a safetensors file (header is not a JSON object)")
     base = 8 + n
     out = {}
     for key, info in header.items():
         if key == "__metadata__":
             continue
-        if info["dtype"] not in _ST_DTYPES:
-            raise CheckpointError(f"{path}: tensor {key} has unsupported dtype {info['dtype']}")
-        start, end = (base + int(o) for o in info["data_offsets"])
+        try:
+            dtype, offsets, shape = info["dtype"], info["data_offsets"], info["shape"]
+            if not isinstance(dtype, str) or dtype not in _ST_DTYPES:
+                raise CheckpointError(f"{path}: tensor {key} has unsupported dtype {dtype!r}")
+            start, end = (base + _index(o) for o in offsets)
+            shape = tuple(_index(s) for s in shape)
+        except (TypeError, KeyError, ValueError) as e:
+            if isinstance(e, CheckpointError):
+                raise
+            raise CheckpointError(
+                f"{path}: bad header entry for tensor {key}: {info!r} (need dtype, shape and "
+                "data_offsets [start, end] of non-negative integers)"
+            ) from None
         if end > size:
             raise CheckpointError(f"{path} is truncated (tensor {key})")
-        shape = tuple(int(s) for s in info["shape"])
-        out[key] = SafetensorsTensor(path, key, _ST_DTYPES[info["dtype"]], shape, start, end)
+        if start > end:
+            raise CheckpointError(f"{path}: tensor {key} has data_offsets {offsets} (end < start)")
+        out[key] = SafetensorsTensor(path, key, _ST_DTYPES[dtype], shape, start, end)
     return out
+
+
+def _index(v: Any) -> int:
+    # bool is an int in Python, and float shapes truncate silently: both are malformed here.
+    if type(v) is not int or v < 0:
+        raise ValueError(f"not a non-negative integer: {v!r}")
+    return v
 
 
 def write_safetensors(
@@ -464,6 +485,8 @@ def read_meta(path: str | Path) -> dict[str, Any]:
         meta = json.loads(f.read_text())
     except json.JSONDecodeError as e:
         raise CheckpointError(f"cannot parse {f}: {e}") from None
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{f}: expected a JSON object, got {type(meta).__name__}")
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"{f}: format {meta.get('format')!r}, expected {FORMAT!r}")
     if meta.get("version") != VERSION:
@@ -528,8 +551,11 @@ def load_converted(
     if not pdir.is_dir():
         raise CheckpointError(f"{path} has {META_FILE} but no {PARAMS_DIR}/ (incomplete copy?)")
     target = convert.resolve_dtype(dtype)
-    with ocp.Checkpointer(ocp.StandardCheckpointHandler()) as reader:
-        item_meta = reader.metadata(pdir).item_metadata
+    try:
+        with ocp.Checkpointer(ocp.StandardCheckpointHandler()) as reader:
+            item_meta = reader.metadata(pdir).item_metadata
+    except (OSError, ValueError) as e:
+        raise CheckpointError(f"{pdir} is not a readable Orbax checkpoint: {_first_line(e)}") from e
     if item_meta is None:
         raise CheckpointError(f"{pdir} is not a readable Orbax checkpoint (no metadata)")
     # PyTreeRestore takes per-leaf RestoreArgs: numpy targets without allocating them first.
@@ -552,9 +578,17 @@ def load_converted(
                 p: ocp.ArrayRestoreArgs(sharding=fn(p, tuple(m.shape)), dtype=want(m))
                 for p, m in flat_meta.items()
             }
-        restored = ckptr.restore(
-            pdir, args=ocp.args.PyTreeRestore(restore_args=traverse_util.unflatten_dict(args))
-        )
+        try:
+            restored = ckptr.restore(
+                pdir, args=ocp.args.PyTreeRestore(restore_args=traverse_util.unflatten_dict(args))
+            )
+        except (OSError, ValueError) as e:  # tensorstore reports damaged files as ValueError
+            if isinstance(e, CheckpointError):
+                raise
+            raise CheckpointError(
+                f"{pdir}: damaged Orbax checkpoint (a file is missing, truncated or corrupted): "
+                f"{_first_line(e)}; convert the checkpoint again or restore a complete copy"
+            ) from e
     finally:
         ckptr.close()
     if sharding is None and not to_host:
@@ -568,6 +602,10 @@ def load_converted(
     if ef.is_file():
         extras = {k: convert.cast(v[...], target) for k, v in read_safetensors(ef).items()}
     return cfg, restored, extras
+
+
+def _first_line(e: BaseException) -> str:
+    return (str(e).strip().splitlines() or [type(e).__name__])[0][:500]
 
 
 def checkpoint_kind(path: str | Path) -> str:
@@ -617,8 +655,21 @@ def load(
     if kind == "workdir":
         from unidepth_jax.train import checkpoint as train_ckpt
 
-        experiment, params = train_ckpt.load_params(path, ema=ema)
-        cfg = ModelConfig.from_dict(experiment["model"])
+        try:
+            experiment, params = train_ckpt.load_params(path, ema=ema)
+            cfg = ModelConfig.from_dict(experiment["model"])
+        except FileNotFoundError as e:
+            raise CheckpointError(
+                f"{path} is a training workdir without a complete checkpoint yet ({e}); wait "
+                "for the first save (config.checkpoint_every steps) or pass another checkpoint"
+            ) from None
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            if isinstance(e, CheckpointError):
+                raise
+            raise CheckpointError(
+                f"{path}: cannot read the training workdir's latest checkpoint or its "
+                f"config.json: {type(e).__name__}: {_first_line(e)}"
+            ) from e
         target = convert.resolve_dtype(dtype)
         fn = _sharding_fn(sharding)
         flat = traverse_util.flatten_dict(params)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import numbers
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -101,16 +102,22 @@ class ModelConfig:
     def from_dict(d: Mapping[str, Any]) -> ModelConfig:
         """Build from a (possibly ml_collections) nested mapping with our field names."""
         d = _to_plain(d)
+        if not isinstance(d, Mapping) or not all(
+            isinstance(d.get(k, {}), Mapping) for k in ("encoder", "decoder")
+        ):
+            raise ValueError(
+                f"a model config is a mapping with mappings encoder, decoder; got {d!r}"
+            )
         enc = dict(d.get("encoder", {}))
         dec = dict(d.get("decoder", {}))
         for k in ("output_idx", "stage_depths", "dims"):
             if k in enc:
-                enc[k] = tuple(int(v) for v in enc[k])
+                enc[k] = _int_tuple(enc[k], f"encoder.{k}")
         if "depths" in dec:
-            dec["depths"] = tuple(int(v) for v in dec["depths"])
+            dec["depths"] = _int_tuple(dec["depths"], "decoder.depths")
         rest = {k: v for k, v in d.items() if k not in ("encoder", "decoder")}
         if "image_shape" in rest:
-            rest["image_shape"] = tuple(int(v) for v in rest["image_shape"])
+            rest["image_shape"] = _int_tuple(rest["image_shape"], "image_shape")
         cfg = ModelConfig(
             encoder=_make(EncoderConfig, enc),
             decoder=_make(DecoderConfig, dec),
@@ -138,10 +145,18 @@ class ModelConfig:
                 "configs/config_v1_*.json (keys 'generic', 'data', 'model')"
             )
         m = cfg["model"]
+        parts = ("pixel_encoder", "pixel_decoder")
+        if not isinstance(m, Mapping) or not all(isinstance(m.get(k, {}), Mapping) for k in parts):
+            raise ValueError(
+                "official config: model, model.pixel_encoder and model.pixel_decoder must be "
+                "JSON objects"
+            )
         if m.get("name", "UniDepthV1") != "UniDepthV1":
             raise ValueError(f"only UniDepthV1 configs are supported, got model.name={m['name']!r}")
         pe = m["pixel_encoder"]
         name = pe["name"]
+        if not isinstance(name, str):
+            raise ValueError(f"official pixel_encoder.name must be a string, got {name!r}")
         if name in _DINOV2:
             enc = EncoderConfig(kind="vit", **_DINOV2[name])
         elif name == "dinov2_custom" or name.startswith("dinov2"):
@@ -244,6 +259,7 @@ class ModelConfig:
     def validate(self) -> None:
         """Raise ValueError on inconsistent settings (before anything is traced)."""
         e, d = self.encoder, self.decoder
+        _check_field_types(self)
         if e.kind not in ("vit", "convnext"):
             raise ValueError(f"encoder.kind must be 'vit' or 'convnext', got {e.kind!r}")
         if len(e.output_idx) != 4:
@@ -278,6 +294,54 @@ class ModelConfig:
             raise ValueError(f"image_shape {self.image_shape} is too small (min side 32)")
 
 
+# Sizes that must be integers >= the given minimum; tuples are checked per entry.
+_INT_FIELDS = {
+    "encoder": dict(
+        embed_dim=1, depth=1, num_heads=1, patch_size=1, img_size=1, stage_depths=1, dims=1,
+        output_idx=1,
+    ),
+    "decoder": dict(hidden_dim=8, depths=0, num_heads=1, expansion=1),
+    "": dict(image_shape=1),
+}  # fmt: skip
+
+
+def _check_field_types(cfg: ModelConfig) -> None:
+    """Types and signs first: later checks do arithmetic that garbage would crash."""
+    for part, fields in _INT_FIELDS.items():
+        obj = getattr(cfg, part) if part else cfg
+        for name, low in fields.items():
+            v = getattr(obj, name)
+            want_tuple = isinstance(getattr(type(obj)(), name), tuple)
+            items = v if isinstance(v, tuple) else (v,)
+            ok = all(
+                isinstance(x, numbers.Integral) and not isinstance(x, bool) and x >= low
+                for x in items
+            )
+            if want_tuple != isinstance(v, tuple) or not ok:
+                kind = "a tuple of integers" if want_tuple else "an integer"
+                where = f"{part}.{name}" if part else name
+                raise ValueError(f"{where} must be {kind} >= {low}, got {v!r}")
+    e = cfg.encoder
+    for name in ("mlp_ratio", "interpolate_offset"):
+        v = getattr(e, name)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not (0 <= v < float("inf")):
+            raise ValueError(f"encoder.{name} must be a finite number >= 0, got {v!r}")
+    if e.kind == "vit" and (e.mlp_ratio <= 0 or e.img_size < e.patch_size):
+        raise ValueError(
+            f"encoder.mlp_ratio must be > 0 and img_size >= patch_size, got mlp_ratio="
+            f"{e.mlp_ratio!r}, img_size={e.img_size}, patch_size={e.patch_size}"
+        )
+    if len(cfg.image_shape) != 2:
+        raise ValueError(f"image_shape must be (H, W), got {cfg.image_shape!r}")
+    for name in ("camera_stop_gradient", "quirk_sorted_token_grid", "quirk_points_network_k"):
+        if not isinstance(getattr(cfg, name), bool):
+            raise ValueError(f"{name} must be True or False, got {getattr(cfg, name)!r}")
+    if not isinstance(e.freeze_patch_embed, bool):
+        raise ValueError(
+            f"encoder.freeze_patch_embed must be True or False, got {e.freeze_patch_embed!r}"
+        )
+
+
 def _cumsum(xs: tuple[int, ...]) -> tuple[int, ...]:
     out, acc = [], 0
     for x in xs:
@@ -310,6 +374,23 @@ def _to_plain(d: Any) -> Any:
     return d
 
 
+def _int_tuple(v: Any, where: str) -> tuple[int, ...]:
+    """A list of integers (integral floats of JSON too) as a tuple, else a named ValueError."""
+    try:
+        items = tuple(v)
+    except TypeError:
+        items = None
+    ok = items is not None and not isinstance(v, str | Mapping)
+    ok = ok and all(
+        not isinstance(x, bool)
+        and (isinstance(x, numbers.Integral) or (isinstance(x, float) and x.is_integer()))
+        for x in items
+    )
+    if not ok:
+        raise ValueError(f"{where} must be a list of integers, got {v!r}")
+    return tuple(int(x) for x in items)
+
+
 def _known(cls: type, d: Mapping[str, Any]) -> dict[str, Any]:
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(d) - names - {"encoder", "decoder"}
@@ -322,3 +403,43 @@ def _known(cls: type, d: Mapping[str, Any]) -> dict[str, Any]:
 
 def _make(cls: type, d: Mapping[str, Any]) -> Any:
     return cls(**_known(cls, d))
+
+
+# --------------------------------------------------------------------------------------------
+# Experiment configs (train.py)
+
+
+def validate_experiment(config: Any) -> ModelConfig:
+    """Check an experiment config before training builds anything; returns its ModelConfig.
+
+    Raises ValueError naming the first field that cannot work (a negative size, a zero
+    period, a probability outside [0, 1], an unknown dataset kind...).
+    """
+    from unidepth_jax.data.config import check_number, validate_data_config
+
+    for key, low in dict(
+        total_steps=1, grad_accum_steps=1, log_every=1, eval_every=0, eval_images=1,
+        eval_batch_size=1, checkpoint_every=1, keep_checkpoints=1, max_nonfinite_streak=1,
+    ).items():  # fmt: skip
+        if key in config:
+            check_number(config, key, "config", low, integer=True)
+    o = config["optimizer"]
+    for key in ("lr", "lr_encoder", "lr_final", "weight_decay", "eps", "clip_norm"):
+        if key in o:
+            check_number(o, key, "config.optimizer", 0.0, integer=False)
+    for key in ("b1", "b2", "warmup_fraction"):
+        if key in o:
+            check_number(o, key, "config.optimizer", 0.0, integer=False, high=1.0)
+    for key, v in dict(config["loss"]).items():
+        if isinstance(v, int | float):
+            check_number(config["loss"], key, "config.loss", 0.0, integer=False)
+    e = config["ema"]
+    check_number(e, "every", "config.ema", 1, integer=True)
+    for key in ("warmup_updates", "tau_updates"):
+        check_number(e, key, "config.ema", 0, integer=True)
+    check_number(e, "decay", "config.ema", 0.0, integer=False, high=1.0)
+    validate_data_config(config["data"])
+    try:
+        return ModelConfig.from_dict(config["model"])
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"config.model: {err}") from None

@@ -180,6 +180,16 @@ def cast(value: np.ndarray, target: Any) -> np.ndarray:
     return value.astype(cast_dtype(value.dtype, resolve_dtype(target)), copy=False)
 
 
+def is_float_dtype(dtype: Any) -> bool:
+    """Whether params of this dtype are weights (float16/32/64, bfloat16, float8)."""
+    dtype = np.dtype(dtype)
+    return np.issubdtype(dtype, np.floating) or dtype in (
+        np.dtype(ml_dtypes.bfloat16),
+        np.dtype(ml_dtypes.float8_e4m3fn),
+        np.dtype(ml_dtypes.float8_e5m2),
+    )
+
+
 def _src_dtype(value: Any) -> np.dtype:
     return np.dtype(value.dtype) if hasattr(value, "dtype") else np.dtype(np.float32)
 
@@ -312,6 +322,8 @@ def _plan(
             missing.append(f"{key} (expected {exp})")
         elif tuple(sd[key].shape) != exp:
             wrong.append(f"{key}: checkpoint {tuple(sd[key].shape)} vs model {exp}")
+        elif not is_float_dtype(_src_dtype(sd[key])):  # an int weight would not be cast
+            wrong.append(f"{key}: checkpoint dtype {_src_dtype(sd[key])} vs model floating")
     extras = []
     for key in sd:
         if key in wanted:
@@ -586,7 +598,7 @@ def _config_from_mapping(d: dict, where: str) -> ModelConfig:
             return ModelConfig.from_official(d)
         if "encoder" in d or "decoder" in d:
             return ModelConfig.from_dict(d)
-    except (KeyError, TypeError, ValueError) as e:
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
         raise ConfigError(f"config {where}: {type(e).__name__}: {e}") from None
     raise ConfigError(
         f"config {where} is neither an official UniDepth config (a 'model' section), a "
