@@ -8,11 +8,13 @@ overridden on the command line, e.g. --config.total_steps=100 --config.loss.inva
 """
 
 import logging
+import sys
 
 from absl import app, flags
 from absl import logging as absl_logging
 from ml_collections import config_flags
 
+from unidepth_jax.config import validate_experiment
 from unidepth_jax.train.trainer import train_and_evaluate
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file.")
@@ -20,9 +22,29 @@ _WORKDIR = flags.DEFINE_string("workdir", None, "Where checkpoints and metrics g
 flags.mark_flags_as_required(["config", "workdir"])
 
 
+def parse_flags(argv: list[str]) -> list[str]:
+    """absl's flag parsing, with a one-line error for an unknown --config.<field> too."""
+    try:
+        return flags.FLAGS(argv)
+    except flags.Error as e:
+        sys.exit(f"FATAL Flags parsing error: {e}\nPass --helpshort to see help on flags.")
+    except (AttributeError, KeyError) as e:  # ml_collections: the override names no field
+        msg = e
+        while isinstance(msg, BaseException) and msg.args:  # KeyError wrapped in AttributeError
+            msg = msg.args[0]
+        msg = " ".join(str(msg).split())
+        sys.exit(
+            f"FATAL Flags parsing error: no such config field {msg} (in a --config.x override)"
+        )
+
+
 def main(argv: list[str]) -> None:
     """Entry point."""
     del argv
+    try:
+        validate_experiment(_CONFIG.value)
+    except ValueError as e:
+        sys.exit(f"FATAL bad config: {e}")
     # Orbax logs every save at INFO through absl; keep the console for the progress bar.
     absl_logging.set_verbosity(absl_logging.WARNING)
     logging.getLogger("unidepth_jax").setLevel(logging.INFO)
@@ -30,4 +52,4 @@ def main(argv: list[str]) -> None:
 
 
 if __name__ == "__main__":
-    app.run(main)
+    app.run(main, flags_parser=parse_flags)

@@ -156,3 +156,93 @@ def default_data_config() -> ml_collections.ConfigDict:
         )
     )
     return c
+
+
+# ----------------------------------------------------------------------------------------
+# Validation (train.py runs it before anything is built).
+# ----------------------------------------------------------------------------------------
+
+
+def check_number(
+    c: Any, key: str, where: str, low: float, integer: bool, high: float | None = None
+) -> None:
+    """ValueError unless `c[key]` is a finite int (or number) in [low, high]."""
+    v = c[key]
+    ok = not isinstance(v, bool) and isinstance(v, int if integer else int | float)
+    if not ok or not (low <= v < float("inf")) or (high is not None and v > high):
+        kind = "an integer" if integer else "a number"
+        bound = f"in [{low:g}, {high:g}]" if high is not None else f">= {low:g}"
+        raise ValueError(f"{where}.{key} must be {kind} {bound}, got {v!r}")
+
+
+def _shape_list(v: Any, where: str) -> None:
+    try:
+        ok = all(len(s) == 2 and all(type(x) is int and x >= 1 for x in s) for s in v)
+    except TypeError:
+        ok = False
+    if not ok:
+        raise ValueError(f"{where} must be a list of (H, W) pairs of positive integers, got {v!r}")
+
+
+def validate_data_config(c: Any, where: str = "config.data") -> None:
+    """Raise ValueError naming the first field of a data config that cannot work."""
+    for key, low in dict(
+        global_batch_size=1, num_copies=1, num_workers=0, worker_buffer_size=1, read_threads=1,
+        prefetch_buffer_size=1, max_bad_skips=0, min_valid_depth_pixels=0, max_rejections=0,
+    ).items():  # fmt: skip
+        check_number(c, key, where, low, integer=True)
+    for group in ("datasets", "eval_datasets"):
+        entries = list(c[group])
+        if group == "datasets" and not entries:
+            raise ValueError(f"{where}.datasets is empty: add dataset_entry(...) items")
+        for i, e in enumerate(entries):
+            w = f"{where}.{group}[{i}]"
+            if not hasattr(e, "keys"):
+                raise ValueError(f"{w} must be a dataset_entry(...) dict, got {e!r}")
+            if e.get("kind") not in _ENTRY_DEFAULTS:
+                raise ValueError(
+                    f"{w}.kind must be one of {sorted(_ENTRY_DEFAULTS)}, got {e.get('kind')!r}"
+                )
+            unknown = set(e) - {"kind", "name", "weight", "si", *_ENTRY_DEFAULTS[e["kind"]]}
+            if unknown:
+                raise ValueError(f"{w}: unknown fields {sorted(unknown)} for a {e['kind']!r} entry")
+            e = {**_ENTRY_DEFAULTS[e["kind"]], "weight": 1.0, **e}
+            if not _positive(e["weight"]):
+                raise ValueError(f"{w}.weight must be > 0, got {e['weight']!r}")
+            check_number(e, "min_depth", w, 0.0, integer=False)
+            if e.get("max_depth") is not None:
+                check_number(e, "max_depth", w, 0.0, integer=False)
+                if e["max_depth"] <= e["min_depth"]:
+                    raise ValueError(
+                        f"{w}: max_depth {e['max_depth']} <= min_depth {e['min_depth']}"
+                    )
+            if "depth_scale" in e and not (_positive(e["depth_scale"])):
+                raise ValueError(f"{w}.depth_scale must be > 0, got {e['depth_scale']!r}")
+            if e["kind"] == "synthetic":
+                check_number(e, "num_samples", w, 1, integer=True)
+                _shape_list([e["image_size"]], f"{w}.image_size")
+    s = c["shape"]
+    if s["mode"] not in ("continuous", "buckets", "fixed"):
+        raise ValueError(
+            f"{where}.shape.mode must be continuous, buckets or fixed, got {s['mode']!r}"
+        )
+    for key in ("multiple", "pixels_min", "pixels_max", "height_min", "width_min"):
+        check_number(s, key, f"{where}.shape", 1, integer=True)
+    lo, hi = s["ratio_bounds"]
+    if not (_positive(lo) and _positive(hi) and lo <= hi):
+        raise ValueError(f"{where}.shape.ratio_bounds must be 0 < low <= high, got {(lo, hi)}")
+    _shape_list(s["buckets"], f"{where}.shape.buckets")
+    _shape_list(s["fixed_shapes"], f"{where}.shape.fixed_shapes")
+    if s["mode"] == "fixed" and not s["fixed_shapes"]:
+        raise ValueError(f"{where}.shape.mode 'fixed' needs shape.fixed_shapes, e.g. [(56, 70)]")
+    a = c["augment"]
+    for key in ("flip_p", "jitter_p", "gamma_p", "blur_p", "grayscale_p", "min_valid_fraction"):
+        check_number(a, key, f"{where}.augment", 0.0, integer=False, high=1.0)
+    for key in ("random_scale", "max_fov_deg", "blur_sigma_min", "blur_sigma_max"):
+        check_number(a, key, f"{where}.augment", 0.0, integer=False)
+    check_number(a, "max_attempts", f"{where}.augment", 1, integer=True)
+    check_number(a, "blur_kernel", f"{where}.augment", 1, integer=True)
+
+
+def _positive(v: Any) -> bool:
+    return not isinstance(v, bool) and isinstance(v, int | float) and 0 < v < float("inf")

@@ -57,6 +57,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -86,12 +87,26 @@ class DataError(ValueError):
 # ----------------------------------------------------------------------------------------
 
 
+def _imread(path: str, flags: int) -> np.ndarray | None:
+    # Decode from memory: cv2.imread crashes on non-UTF-8 file names.
+    try:
+        # Not np.fromfile: it reports a read error (EIO, EINVAL) as an empty file.
+        data = np.frombuffer(Path(path).read_bytes(), np.uint8)
+    except OSError as e:
+        raise DataError(f"{path}: cannot read the file ({e.strerror or e})") from None
+    try:
+        return cv2.imdecode(data, flags) if data.size else None
+    except cv2.error as e:  # e.g. a header claiming more than cv2's 2^30 pixel limit
+        reason = str(e).strip().splitlines()[-1][:200]
+        raise DataError(f"{path}: cannot decode the image ({reason}); re-export it") from None
+
+
 def read_rgb(path: str | os.PathLike) -> np.ndarray:
     """(H, W, 3) uint8 RGB from an 8-bit image file."""
     path = str(path)
     if not os.path.isfile(path):
         raise DataError(f"{path}: RGB file not found; check the dataset root and split file")
-    img = cv2.imread(path, cv2.IMREAD_COLOR)
+    img = _imread(path, cv2.IMREAD_COLOR)
     if img is None:
         raise DataError(f"{path}: cannot decode the image; re-export it as PNG or JPEG")
     return np.ascontiguousarray(img[..., ::-1])
@@ -105,17 +120,20 @@ def read_depth(path: str | os.PathLike, depth_scale: float) -> np.ndarray:
     if path.endswith(".npy"):
         try:
             depth = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as e:
+        except (OSError, ValueError, EOFError) as e:
             raise DataError(
                 f"{path}: cannot read the .npy depth ({e}); re-save with np.save"
             ) from e
+        if not isinstance(depth, np.ndarray) or depth.dtype.kind not in "biuf":
+            what = "an .npz archive" if not isinstance(depth, np.ndarray) else depth.dtype
+            raise DataError(f"{path}: depth must be a float (H, W) array in metres, got {what}")
         if depth.ndim == 3 and depth.shape[-1] == 1:
             depth = depth[..., 0]
         if depth.ndim != 2:
             raise DataError(f"{path}: depth must be (H, W) metres, got shape {depth.shape}")
         depth = depth.astype(np.float32)
     else:
-        raw = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+        raw = _imread(path, cv2.IMREAD_UNCHANGED)
         if raw is None:
             raise DataError(f"{path}: cannot decode the depth PNG; store a 16-bit grayscale PNG")
         if raw.ndim != 2:
@@ -170,7 +188,12 @@ def read_intrinsics(path: str | os.PathLike) -> np.ndarray:
         raise DataError(f"{path}: intrinsics file not found")
     try:
         if path.endswith(".npy"):
-            K = _k_from_numbers(np.load(path, allow_pickle=False), path)
+            values = np.load(path, allow_pickle=False)
+            if not isinstance(values, np.ndarray) or values.dtype.kind not in "biuf":
+                raise DataError(
+                    f"{path}: intrinsics .npy must hold numbers (a 3x3 K or fx fy cx cy)"
+                )
+            K = _k_from_numbers(values, path)
         elif path.endswith(".json"):
             with open(path) as f:
                 obj = json.load(f)
@@ -179,8 +202,11 @@ def read_intrinsics(path: str | os.PathLike) -> np.ndarray:
             else:
                 K = _k_from_numbers(np.array([obj[k] for k in ("fx", "fy", "cx", "cy")]), path)
         else:
-            K = _k_from_numbers(np.loadtxt(path, dtype=np.float64, ndmin=1), path)
-    except (OSError, ValueError, KeyError, TypeError) as e:
+            with warnings.catch_warnings():  # an empty file: reported below as 0 numbers
+                warnings.simplefilter("ignore", UserWarning)
+                values = np.loadtxt(path, dtype=np.float64, ndmin=1)
+            K = _k_from_numbers(values, path)
+    except (OSError, ValueError, KeyError, TypeError, EOFError, OverflowError) as e:
         if isinstance(e, DataError):
             raise
         raise DataError(f"{path}: cannot parse intrinsics ({e}); see the folder format") from e
@@ -192,6 +218,21 @@ def _check_shapes(rgb: np.ndarray, depth: np.ndarray, rgb_path: str, depth_path:
         raise DataError(
             f"{depth_path}: depth is {depth.shape[0]}x{depth.shape[1]} but the image {rgb_path} "
             f"is {rgb.shape[0]}x{rgb.shape[1]}; depth must be at the image's resolution"
+        )
+
+
+def check_depth_range(depth: np.ndarray, path: str, ds: Any) -> None:
+    """DataError if the valid depth lies mostly outside [min_depth, max_depth]: a wrong unit
+    (`depth_scale`) would otherwise train and evaluate on silently masked-out or scaled depth."""
+    valid = depth[depth > 0]
+    if not valid.size:
+        return
+    median = float(np.median(valid))
+    if median > ds.max_depth or median < ds.min_depth:
+        raise DataError(
+            f"{path}: median depth {median:.4g} m lies outside [{ds.min_depth:g}, "
+            f"{ds.max_depth:g}] m; is the depth unit right? (depth_scale={ds.depth_scale:g}: "
+            "16-bit PNG value / depth_scale = metres, e.g. 1000 for millimetres; .npy in metres)"
         )
 
 
@@ -300,6 +341,7 @@ class FolderDataset:
         depth_path = self._find(self.root / "depth", name, (".png", ".npy"), "depth")
         depth = read_depth(depth_path, self.depth_scale)
         _check_shapes(rgb, depth, rgb_path, depth_path)
+        check_depth_range(depth, depth_path, self)
         if self.shared_K is not None:
             K = self.shared_K
         else:
@@ -360,6 +402,7 @@ class NYUv2:
         rgb = read_rgb(rgb_path)
         depth = read_depth(depth_path, self.depth_scale)
         _check_shapes(rgb, depth, rgb_path, depth_path)
+        check_depth_range(depth, depth_path, self)
         mask = _depth_mask(depth, self.max_depth)
         if self.eigen_crop:
             mask &= eigen_crop_nyu(depth.shape)
@@ -447,6 +490,7 @@ class KITTI:
         rgb = read_rgb(rgb_path)
         depth = read_depth(depth_path, self.depth_scale)
         _check_shapes(rgb, depth, rgb_path, depth_path)
+        check_depth_range(depth, depth_path, self)
         K = self.intrinsics(rgb_rel).astype(np.float64)
         if self.precrop:
             ch, cw = KITTI_CROP
