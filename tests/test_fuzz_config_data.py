@@ -330,6 +330,8 @@ def test_folder_dataset_any_defect(tmp_path_factory, defects):
         assert s["rgb"].dtype == np.uint8 and s["rgb"].shape == (h, w, 3)
         assert s["depth"].shape == s["eval_mask"].shape == (h, w)
         assert np.isfinite(s["depth"]).all() and (s["depth"] >= 0).all()
+        valid = s["depth"][s["depth"] > 0]  # in metres: the unit is right
+        assert not valid.size or ds.min_depth <= np.median(valid) <= ds.max_depth
         K = s["K"].astype(np.float64)
         assert K.shape == (3, 3) and np.isfinite(K).all() and K[0, 0] > 0 and K[1, 1] > 0
         pipeline.validate_sample(s, s["path"])

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from _fuzz import assert_named, call, check_result, examples
 from conftest import fixture_path
-from hypothesis import example, given
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
@@ -106,6 +106,10 @@ def test_check_intrinsics_any_matrix(K, hw):
         assert out.dtype == np.float32 and np.isfinite(out).all()
         Kb = out.reshape(-1, 3, 3).astype(np.float64)
         assert (Kb[:, 0, 0] > 0).all() and (Kb[:, 1, 1] > 0).all()
+        # Only fx, fy, cx, cy are read: anything else accepted would be dropped silently.
+        np.testing.assert_allclose(
+            Kb[:, [0, 1, 2, 2, 2], [1, 0, 0, 1, 2]], [[0, 0, 0, 0, 1]], atol=1e-5
+        )
         # Every pixel's ray is a finite float32 unit vector.
         for Ki in Kb:
             corners = np.array([[0.5, 0.5, 1], [hw[1] - 0.5, hw[0] - 0.5, 1]]).T
@@ -169,7 +173,12 @@ def test_letterbox_image_any_size(h0, w0, net):
 # ---------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("hw", [(1, 1), (2, 3000)])
+# Each size is a compile: the long profile adds the 4096-pixel sides (and 4096x4096, 0.5 GB).
+LONG = settings.default.max_examples > 10
+SIZES = [(1, 1), (2, 3000)] + ([(1, 4096), (4096, 1), (3, 4096), (4096, 4096)] if LONG else [])
+
+
+@pytest.mark.parametrize("hw", SIZES)
 def test_infer_extreme_sizes(model, hw):
     """1x1 and a 2x3000 strip (issue 16's `thin.png: division by zero`) give valid output."""
     rgb = np.random.default_rng(0).integers(0, 256, (*hw, 3), dtype=np.uint8)
