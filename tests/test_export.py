@@ -22,6 +22,8 @@ from unidepth_jax.inference import UniDepthV1
 # Same StableHLO compiled by another process: float32 tolerance, observed exactly 0 here.
 EXPORT_TOL = 1e-5
 K = np.array([[60.0, 0, 45], [0, 58, 25], [0, 0, 1]], np.float32)
+# A second camera (fx, fy, cx, cy x 1.1): a pinhole K, as infer requires (last row 0 0 1).
+K_B = np.array([[66.0, 0, 49.5], [0, 63.8, 27.5], [0, 0, 1]], np.float32)
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +41,7 @@ def artifacts(tmp_path_factory, model):
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 256, (2, 50, 90, 3), dtype=np.uint8)
     np.save(root / "rgb2.npy", rgb)
-    np.save(root / "K2.npy", np.stack([K, K * np.float32(1.1)]))
+    np.save(root / "K2.npy", np.stack([K, K_B]))
     np.save(root / "rgb1.npy", rgb[:1])
     return root
 
@@ -83,7 +85,7 @@ def test_exported_equals_infer_with_intrinsics(artifacts, run_standalone, model)
     for k in ref:
         assert got[k].shape == ref[k].shape and got[k].dtype == ref[k].dtype, k
         assert rel_err(got[k], ref[k]) <= EXPORT_TOL, k
-    np.testing.assert_allclose(got["intrinsics"][1], K * np.float32(1.1), rtol=1e-6)
+    np.testing.assert_allclose(got["intrinsics"][1], K_B, rtol=1e-6)
 
 
 def test_exported_equals_infer_without_intrinsics(artifacts, run_standalone, model):
