@@ -147,14 +147,15 @@ def test_read_safetensors_any_damage(tmp_path_factory, f):
 # ---------------------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def official_sd():
-    return {
-        k: v[...]
-        for k, v in checkpoints.read_safetensors(
-            fixture_path("tiny_a", "model.safetensors")
-        ).items()
-    }
+_SD = {}
+
+
+def official_sd() -> dict:
+    """The tiny_a state dict, read once (not a fixture: hypothesis would print it on failure)."""
+    if not _SD:
+        path = fixture_path("tiny_a", "model.safetensors")
+        _SD.update({k: v[...] for k, v in checkpoints.read_safetensors(path).items()})
+    return _SD
 
 
 KEYS = sorted(k for k in checkpoints.read_safetensors(fixture_path("tiny_a", "model.safetensors")))
@@ -181,9 +182,10 @@ def state_dict_change(draw):
 @example(change=("rename", "pixel_decoder.depth_layer.layers_16.0.q.weight", "x"))
 @example(change=("shape", "pixel_encoder.pos_embed", (1, 1)))  # off by one
 @example(change=("dtype", "pixel_encoder.cls_token", np.int32))  # ints: was cast silently
-def test_official_folder_any_key_change(tmp_path_factory, official_sd, change):
+@example(change=("rename", "pixel_encoder.mask_token", "pixel_encoder_mask_token"))
+def test_official_folder_any_key_change(tmp_path_factory, change):
     what, key, detail = change
-    sd = dict(official_sd)
+    sd = dict(official_sd())
     v = sd[key]
     if what == "rename":
         sd[detail] = sd.pop(key)
@@ -207,7 +209,9 @@ def test_official_folder_any_key_change(tmp_path_factory, official_sd, change):
     try:
         checkpoints.load(d)
     except convert.CheckpointMismatchError as e:
-        assert_named(e, key, "pixel_decoder.unknown_extra")
+        # A renamed unused tensor (mask_token) is reported under its new, unknown name.
+        renamed = [detail] if what == "rename" else []
+        assert_named(e, key, "pixel_decoder.unknown_extra", *renamed)
         outcome(e)
         return
     outcome(None)
@@ -328,6 +332,7 @@ def test_converted_folder_any_damaged_file(tmp_path_factory, converted, data, da
 @example(meta=None, field="model")
 @example(meta={"encoder": {"num_heads": 0}}, field="model")
 @example(meta=[1], field=None)  # not an object: meta.get raised AttributeError
+@example(meta={}, field="model")  # the default (ViT-L) config: the error did not name the folder
 def test_converted_meta_any_change(tmp_path_factory, converted, meta, field):
     src = converted[0]
     dst = tmp_path_factory.mktemp("meta") / "ckpt"

@@ -76,6 +76,7 @@ def set_path(d: dict, path: tuple, value) -> dict:
 @example(changes=[(("encoder",), None)])  # dict(None): TypeError
 @example(changes=[(("encoder", "output_idx"), 0)])  # tuple(int(v) for v in 0): TypeError
 @example(changes=[(("image_shape",), {"a": 0})])  # int("a"): a message naming nothing
+@example(changes=[(("encoder", "patch_size"), 3)])  # named "(patch size)", not the field
 def test_model_config_any_change(changes):
     d = TINY_MODEL
     for path, value in changes:
@@ -139,10 +140,12 @@ def same_type(v) -> st.SearchStrategy:
 @example(data=None, field="ema.every")  # -1; 0 would be step % 0
 @example(data=None, field="data.shape.fixed_shapes")  # ((-1, -1),)
 @example(data=None, field="data.datasets")  # ((-1, -1),): entries that are not dicts
+@example(data=None, field="data.shape.ratio_bounds")  # ((-1, -1),): "not enough values to unpack"
+@example(data=None, field="data.augment.random_scale")  # 0.0: 1 / 0 in ContextCrop
 def test_experiment_config_any_change(data, field):
     config = copy.deepcopy(TINY)
     old = get_config(config, field)
-    pinned = ((-1, -1),) if isinstance(old, tuple | list) else -1
+    pinned = ((-1, -1),) if isinstance(old, tuple | list) else 0.0 if isinstance(old, float) else -1
     value = data.draw(same_type(old)) if data is not None else pinned
     try:
         set_config(config, field, value)

@@ -286,7 +286,8 @@ def test_predict_any_size(model, hw, with_k, layout):
         "gray": img[..., 0],
         "rgba": np.dstack([img, img[..., :1]]),
     }[layout]
-    K = np.array([[w * 0.8, 0, w / 2], [0, w * 0.8, h / 2], [0, 0, 1]]) if with_k else None
+    f = 0.8 * max(h, w)  # a 64 degree field of view on the long side
+    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]]) if with_k else None
     (pred,) = P.predict_images(model, [img], [K], batch_size=1)
     assert pred.depth.shape == (h, w) and pred.points.shape == (h, w, 3)
     assert np.isfinite(pred.depth).all() and (pred.depth > 0).all()

@@ -562,7 +562,10 @@ def load_converted(
     ckptr = ocp.Checkpointer(ocp.PyTreeCheckpointHandler(restore_concurrent_gb=1))
     try:
         flat_meta = traverse_util.flatten_dict(item_meta.tree)
-        check_params(cfg, traverse_util.unflatten_dict(flat_meta))
+        try:
+            check_params(cfg, traverse_util.unflatten_dict(flat_meta))
+        except convert.CheckpointMismatchError as e:  # name the folder: its two halves disagree
+            raise convert.CheckpointMismatchError(f"{path}: params/ vs {META_FILE}: {e}") from None
 
         def want(m: Any) -> np.dtype:
             return convert.cast_dtype(np.dtype(m.dtype), target)

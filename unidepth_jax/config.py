@@ -287,7 +287,8 @@ class ModelConfig:
         h, w = self.image_shape
         if e.kind == "vit" and (h % e.patch_size or w % e.patch_size):
             raise ValueError(
-                f"image_shape {self.image_shape} must be multiples of {e.patch_size} (patch size)"
+                f"image_shape {self.image_shape} must be multiples of encoder.patch_size="
+                f"{e.patch_size}"
             )
         # ConvNeXt uses VALID (floor) convolutions; the official 462x616 is not a multiple of 32.
         if min(h, w) < 32:

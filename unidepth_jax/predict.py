@@ -761,8 +761,8 @@ def predict_files(
 ) -> Summary:
     """Predict every image named by `inputs` and write its files to `out_dir` (see module doc).
 
-    Unreadable files are recorded as failures and skipped. Bad intrinsics raise ValueError
-    before anything runs.
+    Unreadable files are recorded as failures and skipped. Bad intrinsics and an output
+    folder that is a file or not writable raise ValueError before anything runs.
     """
     from tqdm import tqdm
 

@@ -187,8 +187,8 @@ def _shape_list(v: Any, where: str) -> None:
 def validate_data_config(c: Any, where: str = "config.data") -> None:
     """Raise ValueError naming the first field of a data config that cannot work."""
     for key, low in dict(
-        global_batch_size=1, num_copies=1, num_workers=0, worker_buffer_size=1, read_threads=1,
-        prefetch_buffer_size=1, max_bad_skips=0, min_valid_depth_pixels=0, max_rejections=0,
+        global_batch_size=1, num_copies=1, num_workers=0, worker_buffer_size=1, read_threads=0,
+        prefetch_buffer_size=0, max_bad_skips=0, min_valid_depth_pixels=0, max_rejections=0,
     ).items():  # fmt: skip
         check_number(c, key, where, low, integer=True)
     for group in ("datasets", "eval_datasets"):
@@ -228,9 +228,11 @@ def validate_data_config(c: Any, where: str = "config.data") -> None:
         )
     for key in ("multiple", "pixels_min", "pixels_max", "height_min", "width_min"):
         check_number(s, key, f"{where}.shape", 1, integer=True)
-    lo, hi = s["ratio_bounds"]
-    if not (_positive(lo) and _positive(hi) and lo <= hi):
-        raise ValueError(f"{where}.shape.ratio_bounds must be 0 < low <= high, got {(lo, hi)}")
+    r = s["ratio_bounds"]
+    if not (len(r) == 2 and _positive(r[0]) and _positive(r[1]) and r[0] <= r[1]):
+        raise ValueError(
+            f"{where}.shape.ratio_bounds must be (low, high), 0 < low <= high, got {r}"
+        )
     _shape_list(s["buckets"], f"{where}.shape.buckets")
     _shape_list(s["fixed_shapes"], f"{where}.shape.fixed_shapes")
     if s["mode"] == "fixed" and not s["fixed_shapes"]:
@@ -238,7 +240,10 @@ def validate_data_config(c: Any, where: str = "config.data") -> None:
     a = c["augment"]
     for key in ("flip_p", "jitter_p", "gamma_p", "blur_p", "grayscale_p", "min_valid_fraction"):
         check_number(a, key, f"{where}.augment", 0.0, integer=False, high=1.0)
-    for key in ("random_scale", "max_fov_deg", "blur_sigma_min", "blur_sigma_max"):
+    for key in ("random_scale", "max_fov_deg"):  # ContextCrop draws in [1 / s, s]
+        if not _positive(a[key]):
+            raise ValueError(f"{where}.augment.{key} must be a number > 0, got {a[key]!r}")
+    for key in ("blur_sigma_min", "blur_sigma_max"):
         check_number(a, key, f"{where}.augment", 0.0, integer=False)
     check_number(a, "max_attempts", f"{where}.augment", 1, integer=True)
     check_number(a, "blur_kernel", f"{where}.augment", 1, integer=True)
