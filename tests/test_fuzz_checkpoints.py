@@ -215,7 +215,9 @@ def test_official_folder_any_key_change(tmp_path_factory, change):
         outcome(e)
         return
     outcome(None)
-    assert what == "dtype" and np.issubdtype(detail, np.floating), f"{change} loaded"
+    # Loads: a float dtype change, or a tensor V1 never reads deleted (register_tokens).
+    benign = what == "delete" and key in convert.UNUSED_OFFICIAL_KEYS
+    assert benign or (what == "dtype" and np.issubdtype(detail, np.floating)), f"{change} loaded"
 
 
 CONFIG_PATHS = [

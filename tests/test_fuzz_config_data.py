@@ -16,6 +16,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 from _data_layouts import write_folder_dataset
 from _fuzz import assert_named, examples, outcome
 from hypothesis import event, example, given
@@ -141,7 +142,7 @@ def same_type(v) -> st.SearchStrategy:
 @example(data=None, field="data.shape.fixed_shapes")  # ((-1, -1),)
 @example(data=None, field="data.datasets")  # ((-1, -1),): entries that are not dicts
 @example(data=None, field="data.shape.ratio_bounds")  # ((-1, -1),): "not enough values to unpack"
-@example(data=None, field="data.augment.random_scale")  # 0.0: 1 / 0 in ContextCrop
+@example(data=None, field="data.augment.random_scale")  # 0.0: 1 / 0 in ContextCrop; < 1 too
 def test_experiment_config_any_change(data, field):
     config = copy.deepcopy(TINY)
     old = get_config(config, field)
@@ -304,6 +305,7 @@ def apply_defect(root: Path, name: str, target: str, kind: str, payload: bytes |
 @example(defects=[("K", "empty", None)])  # np.load of 0 bytes: EOFError
 @example(defects=[("K", "npy_any", npy_bytes(np.array(["1", "2"])))])
 @example(defects=[("rgb", "truncated", None)])
+@example(defects=[("K", "values", b"30.0 30.0 0.0 1e+300")])  # cy = inf as float32
 def test_folder_dataset_any_defect(tmp_path_factory, defects):
     root = tmp_path_factory.mktemp("ds")
     write_folder_dataset(root, n=3)
@@ -350,3 +352,15 @@ def test_folder_dataset_non_utf8_names(tmp_path):
     assert ds.names == [f"seq0/{odd}"]
     s = ds[0]
     assert s["rgb"].shape == (24, 32, 3) and s["depth"].shape == (24, 32)
+
+
+def test_truncated_jpeg_is_a_data_error(tmp_path):
+    """cv2 decodes a JPEG cut short (grey rows); the reader refuses it by its missing EOI."""
+    img = np.random.default_rng(5).integers(0, 256, (9, 1, 3), dtype=np.uint8)
+    full = cv2.imencode(".jpg", img)[1].tobytes()
+    assert cv2.imdecode(np.frombuffer(full[:-2], np.uint8), cv2.IMREAD_COLOR) is not None
+    (tmp_path / "cut.jpg").write_bytes(full[:-2])
+    (tmp_path / "full.jpg").write_bytes(full)
+    with pytest.raises(DataError, match="cut.jpg: truncated JPEG"):
+        readers.read_rgb(tmp_path / "cut.jpg")
+    assert readers.read_rgb(tmp_path / "full.jpg").shape == (9, 1, 3)

@@ -52,6 +52,11 @@ def forged_png(h: int, w: int) -> bytes:
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64))
 
 
+# A JPEG cut 2 bytes short: cv2 decodes it (libjpeg fills the missing data) unless caught.
+TRUNCATED_JPEG = cv2.imencode(
+    ".jpg", np.random.default_rng(5).integers(0, 256, (9, 1, 3), dtype=np.uint8)
+)[1].tobytes()[:-2]
+
 GOOD = ["png8", "png16", "gray8", "gray16", "rgba", "jpeg", "jpeg_exif", "bmp", "tiff16"]
 BAD = ["truncated", "zero_byte", "garbage", "text", "forged_header", "unreadable"]
 
@@ -122,6 +127,7 @@ def write_file(path: Path, data: bytes | None) -> Path:
     utf8=True,
 )
 @example(f=("forged_header", forged_png(100000, 100000), None), utf8=True)  # was a cv2.error
+@example(f=("truncated", TRUNCATED_JPEG, None), utf8=True)  # cv2 decoded it, rows filled grey
 @example(f=("unreadable", None, None), utf8=True)
 def test_read_image_any_file(tmp_path_factory, f, utf8):
     kind, data, hw = f
@@ -347,7 +353,8 @@ def test_predict_files_any_folder(tmp_path_factory, model, files, names, out_is_
     np.save(precious, np.arange(3.0))
     before = {p: p.read_bytes() for p in src.iterdir() if p.is_file() and not p.is_symlink()}
     s = P.predict_files([src], model, out, batch_size=1, workers=1, progress=False)
-    assert s.images == len(paths) and s.written + len(s.failures) == s.images
+    n_inputs = len({p.resolve() for p in paths})  # two links to one file are one input
+    assert s.images == n_inputs and s.written + len(s.failures) == s.images
     assert s.written == len(good), s.text()
     for path, why in s.failures:
         assert path not in good and why, (path, why)

@@ -47,6 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from unidepth_jax import geometry
+from unidepth_jax.data.readers import is_truncated_jpeg
 from unidepth_jax.inference import IMAGENET_MEAN, Letterbox, UniDepthV1, build_infer_fn
 from unidepth_jax.viz import colorize_depth
 
@@ -99,11 +100,14 @@ def read_image(path: str | Path) -> np.ndarray:
     path = Path(path)
     try:
         # Not np.fromfile: it reports a read error (EIO, EINVAL) as an empty file.
-        data = np.frombuffer(path.read_bytes(), np.uint8)
+        raw = path.read_bytes()
     except OSError as e:
         raise ImageReadError(f"cannot read file: {e.strerror or e}") from e
-    if data.size == 0:
+    if not raw:
         raise ImageReadError("empty file")
+    if is_truncated_jpeg(raw):
+        raise ImageReadError("truncated JPEG (no end-of-image marker): the file is incomplete")
+    data = np.frombuffer(raw, np.uint8)
     # ANYDEPTH keeps 16 bits; ANYCOLOR keeps gray as gray and drops alpha. Unlike
     # IMREAD_UNCHANGED, these flags let cv2 apply the EXIF orientation.
     try:

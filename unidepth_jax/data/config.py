@@ -240,9 +240,9 @@ def validate_data_config(c: Any, where: str = "config.data") -> None:
     a = c["augment"]
     for key in ("flip_p", "jitter_p", "gamma_p", "blur_p", "grayscale_p", "min_valid_fraction"):
         check_number(a, key, f"{where}.augment", 0.0, integer=False, high=1.0)
-    for key in ("random_scale", "max_fov_deg"):  # ContextCrop draws in [1 / s, s]
-        if not _positive(a[key]):
-            raise ValueError(f"{where}.augment.{key} must be a number > 0, got {a[key]!r}")
+    check_number(a, "random_scale", f"{where}.augment", 1.0, integer=False)  # in [1 / s, s]
+    if not _positive(a["max_fov_deg"]):
+        raise ValueError(f"{where}.augment.max_fov_deg must be > 0, got {a['max_fov_deg']!r}")
     for key in ("blur_sigma_min", "blur_sigma_max"):
         check_number(a, key, f"{where}.augment", 0.0, integer=False)
     check_number(a, "max_attempts", f"{where}.augment", 1, integer=True)

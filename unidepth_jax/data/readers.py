@@ -87,13 +87,38 @@ class DataError(ValueError):
 # ----------------------------------------------------------------------------------------
 
 
+def is_truncated_jpeg(data: bytes) -> bool:
+    """Whether a JPEG stream ends before its end-of-image marker (cv2 decodes it anyway,
+    filling the missing rows with grey). Walks the marker segments to the first scan, so an
+    EXIF thumbnail's own end marker is skipped; 0xFFD9 cannot occur inside scan data."""
+    if data[:2] != b"\xff\xd8":
+        return False
+    i, n = 2, len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            return False  # not a marker stream this walk understands: cv2 judges
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+        elif marker == 0xDA:  # start of scan: the end marker must follow
+            return data.find(b"\xff\xd9", i) < 0
+        elif marker == 0x01 or 0xD0 <= marker <= 0xD8:  # markers without a length
+            i += 2
+        else:
+            i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
+    return True
+
+
 def _imread(path: str, flags: int) -> np.ndarray | None:
     # Decode from memory: cv2.imread crashes on non-UTF-8 file names.
     try:
         # Not np.fromfile: it reports a read error (EIO, EINVAL) as an empty file.
-        data = np.frombuffer(Path(path).read_bytes(), np.uint8)
+        raw = Path(path).read_bytes()
     except OSError as e:
         raise DataError(f"{path}: cannot read the file ({e.strerror or e})") from None
+    if is_truncated_jpeg(raw):
+        raise DataError(f"{path}: truncated JPEG (no end-of-image marker); re-export it")
+    data = np.frombuffer(raw, np.uint8)
     try:
         return cv2.imdecode(data, flags) if data.size else None
     except cv2.error as e:  # e.g. a header claiming more than cv2's 2^30 pixel limit
@@ -178,6 +203,8 @@ def validate_intrinsics(K: np.ndarray, source: str) -> np.ndarray:
         raise DataError(f"{source}: focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
     if not np.allclose(K[2], (0, 0, 1)):
         raise DataError(f"{source}: last row of K must be 0 0 1, got {K[2].tolist()}")
+    if np.abs(K).max() > 1e12 or min(K[0, 0], K[1, 1]) < 1e-6:  # float32 rays stay finite
+        raise DataError(f"{source}: intrinsics out of range (|entries| <= 1e12, focals >= 1e-6 px)")
     return K.astype(np.float32)
 
 
