@@ -78,6 +78,6 @@ def check_result(out: dict, b: int, h: int, w: int, K: np.ndarray | None = None)
     x, y = depth * (u - cx) / fx, depth * (v - cy) / fy
     # The official angle route (atan2, arccos, tan) loses precision far off the axis.
     slope = np.maximum(np.abs(u - cx) / fx, np.abs(v - cy) / fy)
-    tol = 3e-5 * depth * (1 + slope) ** 2  # observed <= 5e-6 (tiny_a, f = 0.01 px)
+    tol = 2e-5 * depth * (1 + slope) ** 2  # observed <= 5e-6 (tiny_a, slopes <= 126)
     assert (np.abs(points[..., 0] - x) <= tol).all(), np.abs(points[..., 0] - x).max()
     assert (np.abs(points[..., 1] - y) <= tol).all(), np.abs(points[..., 1] - y).max()

@@ -143,10 +143,12 @@ def same_type(v) -> st.SearchStrategy:
 @example(data=None, field="data.datasets")  # ((-1, -1),): entries that are not dicts
 @example(data=None, field="data.shape.ratio_bounds")  # ((-1, -1),): "not enough values to unpack"
 @example(data=None, field="data.augment.random_scale")  # 0.0: 1 / 0 in ContextCrop; < 1 too
+@example(data=None, field="data.augment.blur_kernel")  # 2: a cv2.error in the Gaussian blur
 def test_experiment_config_any_change(data, field):
     config = copy.deepcopy(TINY)
     old = get_config(config, field)
     pinned = ((-1, -1),) if isinstance(old, tuple | list) else 0.0 if isinstance(old, float) else -1
+    pinned = {"data.augment.blur_kernel": 2}.get(field, pinned)
     value = data.draw(same_type(old)) if data is not None else pinned
     try:
         set_config(config, field, value)

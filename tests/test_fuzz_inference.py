@@ -222,8 +222,9 @@ def test_infer_any_values(model, base, dtype, bad, layout):
 @example(f=(60.0, 60.0), c=(4.5, 3.5))
 @example(f=(1e6, 1e6), c=(-1e4, 1e4))  # huge focal, principal point far outside
 @example(f=(0.01, 0.01), c=(4.5, 3.5))  # 178 degree field of view
-@example(f=(60.0, 60.0), c=(6e4, 3.5))  # the largest principal point offset allowed
-@example(f=(60.0, 60.0), c=(1e6, 3.5))  # rays past 89.9 degrees: named error
+@example(f=(60.0, 60.0), c=(5990.0, 3.5))  # about the largest offset allowed (slope 100)
+@example(f=(60.0, 60.0), c=(1e6, 3.5))  # rays past 89.4 degrees: named error
+@example(f=(1.0, 0.25), c=(0.0, 148.0))  # slope 590 in y: points were 10% off (arccos route)
 def test_infer_any_intrinsics(model, f, c):
     K = np.array([[f[0], 0, c[0]], [0, f[1], c[1]], [0, 0, 1]])
     rgb = np.random.default_rng(1).random((2, 7, 9, 3), dtype=np.float32)

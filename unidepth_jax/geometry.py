@@ -169,10 +169,11 @@ def backproject(K: jax.Array, depth: jax.Array) -> jax.Array:
     return spherical_zbuffer_to_euclidean(angles, depth)
 
 
-# Largest |u - cx| / fx (and |v - cy| / fy) over an image's pixels, i.e. rays up to 89.94
-# degrees off the optical axis: beyond it the float32 angle route from rays to points
-# (`spherical_zbuffer_to_euclidean`) loses all precision.
-MAX_RAY_SLOPE = 1e3
+# Largest |u - cx| / fx (and |v - cy| / fy) over an image's pixels: rays up to 89.4 degrees
+# off the optical axis. The float32 angle route from rays to points
+# (`spherical_zbuffer_to_euclidean`, official) loses precision as the slope grows, fastest in
+# y (arccos near +-1): ~6e-4 relative error at slope 100 on tiny_a, 7% at 1000.
+MAX_RAY_SLOPE = 100.0
 
 
 def check_intrinsics(
@@ -223,7 +224,7 @@ def check_intrinsics(
         sy = np.maximum(np.abs(0.5 - cy), np.abs(h - 0.5 - cy)) / fy
         if np.any(np.maximum(sx, sy) > MAX_RAY_SLOPE):
             raise ValueError(
-                f"{name} put pixels of the {h}x{w} image more than 89.9 degrees off the optical "
+                f"{name} put pixels of the {h}x{w} image more than 89.4 degrees off the optical "
                 f"axis (|u - cx| / fx up to {float(np.max(np.maximum(sx, sy))):.3g}): the "
                 f"principal point is far outside the image or the focal length is tiny; "
                 f"got {K.tolist()}"

@@ -247,6 +247,8 @@ def validate_data_config(c: Any, where: str = "config.data") -> None:
         check_number(a, key, f"{where}.augment", 0.0, integer=False)
     check_number(a, "max_attempts", f"{where}.augment", 1, integer=True)
     check_number(a, "blur_kernel", f"{where}.augment", 1, integer=True)
+    if a["blur_kernel"] % 2 == 0:
+        raise ValueError(f"{where}.augment.blur_kernel must be odd, got {a['blur_kernel']}")
 
 
 def _positive(v: Any) -> bool:
