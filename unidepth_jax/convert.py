@@ -260,7 +260,9 @@ def mismatch_message(
             f"- {len(missing)} key(s) the model needs are missing:\n{_group(missing, sep)}"
         )
     if wrong:
-        parts.append(f"- {len(wrong)} key(s) have the wrong shape:\n{_group(wrong, sep)}")
+        parts.append(
+            f"- {len(wrong)} key(s) have the wrong shape (or dtype):\n{_group(wrong, sep)}"
+        )
     if unknown:
         parts.append(f"- {len(unknown)} unknown key(s) in the checkpoint:\n{_group(unknown, sep)}")
     parts.append(
