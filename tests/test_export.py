@@ -30,6 +30,8 @@ EXPORT_TOL = 1e-5
 K = np.array([[60.0, 0, 45], [0, 58, 25], [0, 0, 1]], np.float32)
 # Never importable in the minimal venv: the loader must not need any of the project's stack.
 PROJECT_ONLY = ("unidepth_jax", "flax", "optax", "orbax", "grain", "cv2", "ml_collections")
+# A second camera (fx, fy, cx, cy x 1.1): a pinhole K, as infer requires (last row 0 0 1).
+K_B = np.array([[66.0, 0, 49.5], [0, 63.8, 27.5], [0, 0, 1]], np.float32)
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +50,7 @@ def artifacts(tmp_path_factory, model):
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 256, (2, 50, 90, 3), dtype=np.uint8)
     np.save(root / "rgb2.npy", rgb)
-    np.save(root / "K2.npy", np.stack([K, K * np.float32(1.1)]))
+    np.save(root / "K2.npy", np.stack([K, K_B]))
     np.save(root / "rgb1.npy", rgb[:1])
     return root
 
@@ -147,7 +149,7 @@ def test_minimal_venv_runs_artifact_equal_to_infer(artifacts, model, tmp_path):
             print(f"{out.name} {k}: max rel. error vs infer {err:.1e}")
             assert err <= EXPORT_TOL, (out.name, k, err)
     np.testing.assert_allclose(
-        np.load(tmp_path / "out2.npz")["intrinsics"][1], K * np.float32(1.1), rtol=1e-6
+        np.load(tmp_path / "out2.npz")["intrinsics"][1], K_B, rtol=1e-6
     )
 
 
