@@ -18,6 +18,9 @@ texture scale agree with the metric depth. The pinhole camera has a horizontal F
 `hfov_deg` (default 40-110 degrees), a principal point up to 5 % off centre, square pixels,
 random height, pitch, yaw and a little roll. Depth is z-buffer depth in metres; 0 marks sky
 and surfaces beyond `max_range` (80 m outdoors, like a lidar's reach).
+
+`SyntheticSequence` films one scene from a camera moving along a path (walking through the
+room, driving along the street) with one fixed K: sequences for the shared-camera benchmark.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from typing import Any
 import numpy as np
 
 _STREAM = 0x517E
+_SEQ_STREAM = 0x5E9C
 _SPLITS = {"train": 0, "val": 1, "test": 2}
 SCENES = ("indoor", "outdoor")
 
@@ -52,6 +56,7 @@ class _Scene:
         self.ambient = 0.5
         self.fog = math.inf
         self.tyre = -1
+        self.path: dict[str, Any] = {}  # start pose and travel direction (camera paths)
 
     def material(self, pattern: int, c1, c2=None, period: float = 1.0, **extra: Any) -> int:
         """Register a material and return its id."""
@@ -196,12 +201,132 @@ class SyntheticScenes:
         )
 
 
+class SyntheticSequence:
+    """Frames of one synthetic room or street filmed by a camera moving along a path.
+
+    Indoors the camera walks forward across the room (up to `travel` metres, default 2.5,
+    stopping 0.4 m short of the walls; furniture keeps clear of the walk); outdoors it drives
+    along the street (default 20 m; its lane is kept free of vehicles). Along the way the yaw
+    pans by +-`pan_deg` (default 15 indoors, 5 outdoors) and the height bobs by 2 cm. K is
+    fixed for the whole sequence (drawn like `SyntheticScenes`), the scene is static, and
+    frame i is a pure function of (scene, seed, split, index, i). Each frame is a `SyntheticScenes`
+    item plus `frame` (its number) and `pose` (4, 4) float64 camera-to-world (world Y up,
+    camera x right, y down, z forward; metres).
+    """
+
+    def __init__(
+        self,
+        scene: str = "indoor",
+        index: int = 0,
+        num_frames: int = 24,
+        seed: int = 0,
+        split: str = "test",
+        image_size: tuple[int, int] = (240, 320),
+        hfov_deg: tuple[float, float] = (40.0, 110.0),
+        travel: float | None = None,
+        pan_deg: float | None = None,
+        max_range: float | None = None,
+        min_depth: float = 0.01,
+        max_depth: float | None = None,
+    ) -> None:
+        if scene not in SCENES + ("mixed",):
+            raise ValueError(f"synthetic scene must be one of {SCENES + ('mixed',)}, not {scene!r}")
+        if split not in _SPLITS:
+            raise ValueError(f"synthetic split must be one of {tuple(_SPLITS)}, not {split!r}")
+        if num_frames < 1:
+            raise ValueError(f"num_frames must be >= 1, got {num_frames}")
+        self.seed, self.split, self.index = int(seed), split, int(index)
+        self.num_frames = int(num_frames)
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        # The requested scene is part of the seed: room i and street i get different cameras.
+        code = (SCENES + ("mixed",)).index(scene)
+        rng = np.random.default_rng([_SEQ_STREAM, self.seed, _SPLITS[split], self.index, code])
+        self.kind = scene if scene != "mixed" else SCENES[int(rng.integers(2))]
+        self._code = code
+        h, w = self.image_size
+        self.K = _random_intrinsics(rng, h, w, hfov_deg)
+        indoor = self.kind == "indoor"
+        travel = (2.5 if indoor else 20.0) if travel is None else float(travel)
+        self.scene_, _, _ = (_build_room if indoor else _build_street)(rng, travel)
+        self.noise_seed = int(rng.integers(1 << 30))
+        self.pan = math.radians((15.0 if indoor else 5.0) if pan_deg is None else pan_deg)
+        self.max_range = float(max_range if max_range is not None else (20.0 if indoor else 80.0))
+        self.min_depth = float(min_depth)
+        self.max_depth = float(max_depth if max_depth is not None else self.max_range)
+        self.name = f"synthetic_{self.kind}_sequence_{self.index}"
+
+    @property
+    def travel(self) -> float:
+        """Metres the camera moves from the first frame to the last."""
+        return self.scene_.path["travel"]
+
+    def __len__(self) -> int:
+        return self.num_frames
+
+    def __repr__(self) -> str:
+        return (
+            f"SyntheticSequence({self.kind!r}, index={self.index}, num_frames={self.num_frames}, "
+            f"seed={self.seed}, image_size={self.image_size}, travel={self.travel:.2f} m)"
+        )
+
+    def pose(self, i: int) -> np.ndarray:
+        """(4, 4) camera-to-world pose of frame i."""
+        path = self.scene_.path
+        s = i / (self.num_frames - 1) if self.num_frames > 1 else 0.0
+        pos = path["start"] + path["travel"] * s * path["direction"]
+        pos = pos + np.array([0.0, 0.02 * math.sin(4 * math.pi * s), 0.0])
+        R = _camera_rotation(
+            path["yaw"] + self.pan * math.sin(2 * math.pi * s), path["pitch"], path["roll"]
+        )
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, pos
+        return T
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        i = int(i)
+        if not 0 <= i < self.num_frames:
+            raise IndexError(f"{self!r} has no frame {i}")
+        T = self.pose(i)
+        rgb, depth = _render(
+            self.scene_, self.K, T[:3, :3], T[:3, 3], self.image_size, self.max_range,
+            self.noise_seed,
+        )  # fmt: skip
+        rng = np.random.default_rng(
+            [_SEQ_STREAM, self.seed, _SPLITS[self.split], self.index, self._code, i]
+        )
+        rgb = rgb + rng.normal(0.0, 1.5 / 255.0, rgb.shape)
+        depth = depth.astype(np.float32)
+        return dict(
+            rgb=np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8),
+            depth=depth,
+            K=self.K.astype(np.float32),
+            eval_mask=(depth > 0) & (depth < self.max_depth),
+            dataset=self.name,
+            scene=self.kind,
+            min_depth=self.min_depth,
+            max_depth=self.max_depth,
+            frame=i,
+            pose=T,
+            path=f"synthetic://{self.name}/{self.split}/{i}",
+        )
+
+
 def _random_intrinsics(rng: np.random.Generator, h: int, w: int, hfov_deg) -> np.ndarray:
     hfov = math.radians(rng.uniform(*hfov_deg))
     f = w / 2.0 / math.tan(hfov / 2.0)
     cx = w * (0.5 + rng.uniform(-0.05, 0.05))
     cy = h * (0.5 + rng.uniform(-0.05, 0.05))
     return np.array([[f, 0, cx], [0, f, cy], [0, 0, 1]], np.float64)
+
+
+def _room_reach(p: np.ndarray, d: np.ndarray, room: np.ndarray, margin: float) -> float:
+    """How far `p` can move along the horizontal unit `d` and stay `margin` inside the room."""
+    reach = math.inf
+    for k in (0, 2):
+        if abs(d[k]) > 1e-9:
+            wall = room[k] - margin if d[k] > 0 else margin
+            reach = min(reach, (wall - p[k]) / d[k])
+    return max(reach, 0.0)
 
 
 def _camera_rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
@@ -281,7 +406,9 @@ def _furniture(sc: _Scene, rng, kind: str, x: float, z: float, yaw90: bool, mat:
     return [x0, z0, x1, z1]
 
 
-def _build_room(rng: np.random.Generator) -> tuple[_Scene, np.ndarray, np.ndarray]:
+def _build_room(
+    rng: np.random.Generator, travel: float = 0.0
+) -> tuple[_Scene, np.ndarray, np.ndarray]:
     sc = _Scene()
     room = np.array([rng.uniform(3.0, 8.0), rng.uniform(2.4, 3.2), rng.uniform(3.0, 10.0)])
     sc.room = room
@@ -352,11 +479,19 @@ def _build_room(rng: np.random.Generator) -> tuple[_Scene, np.ndarray, np.ndarra
     centre = np.array([room[0] / 2, room[2] / 2])
     to_centre = centre - cam[[0, 2]]
     yaw = math.atan2(to_centre[0], to_centre[1]) + math.radians(rng.uniform(-35, 35))
-    R = _camera_rotation(
-        yaw, math.radians(rng.uniform(-5.0, 25.0)), math.radians(rng.uniform(-3, 3))
-    )
+    pitch, roll = math.radians(rng.uniform(-5.0, 25.0)), math.radians(rng.uniform(-3, 3))
+    R = _camera_rotation(yaw, pitch, roll)
+    # A camera path (sequences): walk forward, stopping 0.4 m short of the walls; furniture
+    # keeps clear of the whole walk. travel = 0 leaves the single-image scenes unchanged.
+    ahead = np.array([math.sin(yaw), 0.0, math.cos(yaw)])
+    if travel > 0:
+        travel = min(travel, _room_reach(cam, ahead, room, 0.4))
+    end = cam + travel * ahead
+    sc.path = dict(start=cam, direction=ahead, travel=float(travel), yaw=yaw, pitch=pitch)
+    sc.path["roll"] = roll
 
-    placed = [[cam[0] - 0.45, cam[2] - 0.45, cam[0] + 0.45, cam[2] + 0.45]]
+    lo, hi = np.minimum(cam, end)[[0, 2]] - 0.45, np.maximum(cam, end)[[0, 2]] + 0.45
+    placed = [[lo[0], lo[1], hi[0], hi[1]]]
     kinds = ["table", "desk", "chair", "chair", "bed", "sofa", "wardrobe", "shelf", "cabinet"]
     for _ in range(int(rng.integers(3, 10))):
         kind = kinds[int(rng.integers(len(kinds)))]
@@ -437,7 +572,9 @@ def _vehicle(sc: _Scene, rng, x: float, z: float) -> float:
     return length
 
 
-def _build_street(rng: np.random.Generator) -> tuple[_Scene, np.ndarray, np.ndarray]:
+def _build_street(
+    rng: np.random.Generator, travel: float = 0.0
+) -> tuple[_Scene, np.ndarray, np.ndarray]:
     sc = _Scene()
     lanes = int(rng.integers(2, 5))
     lane_w = rng.uniform(3.0, 3.6)
@@ -521,7 +658,7 @@ def _build_street(rng: np.random.Generator) -> tuple[_Scene, np.ndarray, np.ndar
         parked = abs(abs(lane_x) - (half - 1.1)) < 1e-9
         while z < 120.0:
             if rng.uniform() < (0.7 if parked else 0.3) and not (
-                abs(lane_x - cam_x) < 2.0 and z < 6.0
+                abs(lane_x - cam_x) < 2.0 and z < 6.0 + travel
             ):
                 length = _vehicle(sc, rng, lane_x + rng.uniform(-0.2, 0.2), z)
             else:
@@ -544,9 +681,12 @@ def _build_street(rng: np.random.Generator) -> tuple[_Scene, np.ndarray, np.ndar
         clouds=rng.uniform(0.0, 0.6),
     )
     yaw = math.radians(rng.uniform(-20.0, 20.0))
-    R = _camera_rotation(
-        yaw, math.radians(rng.uniform(-5.0, 10.0)), math.radians(rng.uniform(-2, 2))
-    )
+    pitch, roll = math.radians(rng.uniform(-5.0, 10.0)), math.radians(rng.uniform(-2, 2))
+    R = _camera_rotation(yaw, pitch, roll)
+    # Sequences drive along the street (+Z); the camera's lane is kept clear of vehicles.
+    ahead = np.array([0.0, 0.0, 1.0])
+    sc.path = dict(start=cam, direction=ahead, travel=float(travel), yaw=yaw, pitch=pitch)
+    sc.path["roll"] = roll
     return sc, R, cam
 
 
