@@ -1,6 +1,7 @@
 """The `unidepth-jax` command: `predict` and `export` (more subcommands register in COMMANDS).
 
     unidepth-jax predict INPUT... --ckpt DIR --out DIR [--intrinsics FILE|fx,fy,cx,cy] [--batch N]
+    unidepth-jax predict VIDEO|FRAMES_DIR --shared-camera [--camera-frames N] --ckpt DIR --out DIR
     unidepth-jax export --ckpt DIR --shape H,W --batch B [--with-intrinsics] OUT
 
 Exit codes: 0 success, 1 some images failed, 2 usage error (bad arguments, bad intrinsics,
@@ -82,6 +83,28 @@ def add_predict_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--workers", type=_positive, default=2, help="reader and writer threads each")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    # Sequences and the viewer (unidepth_jax/sequence.py, unidepth_jax/viewer.py).
+    p.add_argument(
+        "--shared-camera",
+        action="store_true",
+        help="the inputs (one video, or image files/folders) are one sequence: predict the "
+        "camera on --camera-frames frames, prompt every frame with their median K",
+    )
+    p.add_argument(
+        "--camera-frames",
+        type=_positive,
+        default=None,
+        help="frames, spread over the sequence, to predict the camera on (default: all)",
+    )
+    p.add_argument(
+        "--viewer", action="store_true", help="also write <stem>.html: RGB, depth, 3D points"
+    )
+    p.add_argument(
+        "--viewer-points",
+        type=_positive,
+        default=200_000,
+        help="most points the viewer shows (every s-th pixel per axis; default 200000)",
+    )
 
 
 def run_predict(a: argparse.Namespace) -> int:
@@ -96,11 +119,26 @@ def run_predict(a: argparse.Namespace) -> int:
     files, missing = predict.expand_inputs(a.inputs, a.recursive)
     if not files:
         raise UsageError(f"no input files found in {' '.join(missing) or a.inputs}")
+    from unidepth_jax import sequence
+
+    seq = None
+    if sequence.wants_sequence(a) or a.camera_frames is not None:
+        try:
+            seq = sequence.open_from_args(a)
+        except ValueError as e:
+            raise UsageError(str(e)) from e
     model = _load_model(a.ckpt)
     if a.batch is None:
         import jax
 
         a.batch = 1 if jax.default_backend() == "cpu" else 4
+    if seq is not None:
+        try:
+            summary = sequence.run_from_args(a, seq, model, lookup)
+        except sequence.SequenceError as e:
+            raise UsageError(str(e)) from e
+        print(summary.text())
+        return summary.exit_code
     summary = predict.predict_files(
         a.inputs,
         model,
@@ -114,6 +152,7 @@ def run_predict(a: argparse.Namespace) -> int:
         workers=a.workers,
         progress=not a.no_progress,
         checkpoint=str(a.ckpt),
+        viewer_points=a.viewer_points if a.viewer else None,
     )
     print(summary.text())
     return summary.exit_code

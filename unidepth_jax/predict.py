@@ -584,7 +584,8 @@ def write_outputs(
     record.update(
         image_size={"height": int(depth.shape[0]), "width": int(depth.shape[1])},
         intrinsics=np.asarray(pred.intrinsics, float).tolist(),
-        intrinsics_source="given" if pred.intrinsics_given else "predicted",
+        intrinsics_source=record.get("intrinsics_source")  # e.g. "shared" (sequence.py)
+        or ("given" if pred.intrinsics_given else "predicted"),
         intrinsics_pred=np.asarray(pred.intrinsics_pred, float).tolist(),
         depth_m={
             "min": float(d.min()) if d.size else None,
@@ -676,11 +677,13 @@ def predict_files(
     workers: int = 2,
     progress: bool = True,
     checkpoint: str | None = None,
+    viewer_points: int | None = None,
 ) -> Summary:
     """Predict every image named by `inputs` and write its files to `out_dir` (see module doc).
 
     Unreadable files are recorded as failures and skipped. Bad intrinsics raise ValueError
-    before anything runs.
+    before anything runs. `viewer_points` also writes `<name>.html` (unidepth_jax/viewer.py)
+    showing at most that many points.
     """
     from tqdm import tqdm
 
@@ -764,6 +767,7 @@ def predict_files(
                     "timing_s": {"read": round(t_read, 4), "compute": round(dt / len(ready), 4)},
                 }
                 job = (predictor, prep, raw, rgb8, out_dir, names[i], meta, ply, ply_stride)
+                job += (viewer_points,)
                 fut = writers.submit(_finish_write, *job)
                 fut.add_done_callback(tick)
                 writes.append((i, fut))
@@ -801,8 +805,18 @@ def _finish_write(
     meta: dict[str, Any],
     ply: bool,
     ply_stride: int,
+    viewer_points: int | None = None,
 ) -> dict[str, Any]:
     t0 = time.perf_counter()
     pred = predictor.finish(prep, raw)
     meta["timing_s"]["postprocess"] = round(time.perf_counter() - t0, 4)
-    return write_outputs(pred, rgb8, out_dir, name, meta, ply, ply_stride)
+    record = write_outputs(pred, rgb8, out_dir, name, meta, ply, ply_stride)
+    if viewer_points:
+        from unidepth_jax.viewer import write_viewer
+
+        info = {"source": meta["source"], "intrinsics": record["intrinsics_source"]}
+        write_viewer(
+            out_dir / f"{name}.html", rgb8, pred.depth, pred.points, pred.intrinsics,
+            max_points=viewer_points, title=name, info=info,
+        )  # fmt: skip
+    return record
