@@ -34,6 +34,10 @@ _ENTRY_DEFAULTS: dict[str, dict[str, Any]] = {
         depth_scale=1000.0,
         min_depth=0.01,
         max_depth=1000.0,
+        # A held-out part of the same folder (fine-tuning, configs/finetune.py): `holdout` of
+        # the images, picked by a hash of their names, and which part this entry reads.
+        holdout=0.0,
+        part="all",  # all | train | heldout
     ),
     "nyu": dict(
         path="",

@@ -44,6 +44,7 @@ p * V .. p * V + V - 1; all images share one (H, W)):
 from __future__ import annotations
 
 import logging
+import zlib
 from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
@@ -102,7 +103,7 @@ def build_source(entry: Mapping[str, Any], seed: int = 0) -> Any:
             name=entry["name"],
         )
     if kind == "folder":
-        return readers.FolderDataset(
+        folder = readers.FolderDataset(
             entry["path"],
             name=entry["name"],
             depth_scale=entry["depth_scale"],
@@ -110,6 +111,7 @@ def build_source(entry: Mapping[str, Any], seed: int = 0) -> Any:
             min_depth=entry["min_depth"],
             max_depth=entry["max_depth"],
         )
+        return held_out_part(folder, entry.get("holdout", 0.0), entry.get("part", "all"))
     if kind == "nyu":
         return readers.NYUv2(
             entry["path"],
@@ -135,6 +137,53 @@ def build_source(entry: Mapping[str, Any], seed: int = 0) -> Any:
             max_depth=entry["max_depth"],
         )
     raise ValueError(f"unknown dataset kind {kind!r} (synthetic, folder, nyu, kitti)")
+
+
+class Subset:
+    """Random-access view of some indices of a source."""
+
+    def __init__(self, source: Any, indices: Sequence[int], label: str) -> None:
+        self.source, self.indices, self.label = source, list(indices), label
+        if hasattr(source, "names"):
+            self.names = [source.names[i] for i in self.indices]
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        return self.source[self.indices[index]]
+
+    def __repr__(self) -> str:
+        return f"{self.label} part of {self.source!r}: {len(self)} images"
+
+
+def holdout_indices(names: Sequence[str], fraction: float) -> list[int]:
+    """Indices of the round(fraction * n) names (at least 1, at most n - 1) held out.
+
+    The names with the smallest CRC32 are held out: a fixed, order-independent pick that
+    spreads over the folder (and so over a sequence's frames) without a seed.
+    """
+    n = len(names)
+    if not 0.0 < fraction < 1.0:
+        raise ValueError(f"holdout must be a fraction in (0, 1), got {fraction}")
+    if n < 2:
+        raise DataError(f"holdout needs at least 2 images to hold some out, the folder has {n}")
+    k = min(max(1, round(fraction * n)), n - 1)
+    order = sorted(range(n), key=lambda i: (zlib.crc32(names[i].encode()), names[i]))
+    return sorted(order[:k])
+
+
+def held_out_part(source: Any, fraction: float, part: str) -> Any:
+    """`source` itself (part "all"), or its training or held-out part (`holdout_indices`)."""
+    if part not in ("all", "train", "heldout"):
+        raise ValueError(f"folder entry part must be all, train or heldout, not {part!r}")
+    if part == "all":
+        return source
+    if not fraction:
+        raise ValueError(f"part={part!r} needs holdout > 0 (the fraction held out)")
+    held = set(holdout_indices(source.names, float(fraction)))
+    keep = [i for i in range(len(source)) if (i in held) == (part == "heldout")]
+    return Subset(source, keep, part)
 
 
 def validate_sample(sample: Mapping[str, Any], where: str) -> None:
