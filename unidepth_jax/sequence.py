@@ -594,39 +594,41 @@ def predict_sequence(
                 failures.append((str(frame.source), f"writing outputs failed: {e}"))
             bar.update(1)
 
-        stream = stream_predictions(predictor, source, k_for, check=check, stats=stats)
-        for item, raw, dt in stream:
-            n_frames += 1
-            if raw is None:
-                failed(item.frame)
-                bar.update(1)
-                continue
-            if depth_video and video is None:
-                hw = item.prepared.image_hw
-                lo, hi = estimate.depth_range if estimate and estimate.depth_range else (0, 0)
-                if not hi > lo:  # no camera pass: the first frame sets the scale
-                    from unidepth_jax.viz import depth_range
+        try:
+            stream = stream_predictions(predictor, source, k_for, check=check, stats=stats)
+            for item, raw, dt in stream:
+                n_frames += 1
+                if raw is None:
+                    failed(item.frame)
+                    bar.update(1)
+                    continue
+                if depth_video and video is None:
+                    hw = item.prepared.image_hw
+                    lo, hi = estimate.depth_range if estimate and estimate.depth_range else (0, 0)
+                    if not hi > lo:  # no camera pass: the first frame sets the scale
+                        from unidepth_jax.viz import depth_range
 
-                    lo, hi = depth_range(predictor.finish(item.prepared, raw).depth)
-                fps = source.fps if source.fps > 0 else 10.0
-                video = DepthVideo(out_dir / f"{source.stem}_depth.mp4", fps, hw, lo, hi)
-            meta = {
-                "source": str(item.frame.source),
-                "frame_index": item.frame.index,
-                "checkpoint": checkpoint,
-                "mode": "exact" if exact else "network-shape batch",
-                "intrinsics_source": source_of(item.frame),
-                "timing_s": {"compute": round(dt, 4)},
-            }
-            job = (predictor, item, raw, out_dir, meta, ply, ply_stride, viewer_points, video)
-            writes.append((item.frame, writers.submit(_write_frame, *job)))
-            while len(writes) > 2 * max(batch_size, workers):
+                        lo, hi = depth_range(predictor.finish(item.prepared, raw).depth)
+                    fps = source.fps if source.fps > 0 else 10.0
+                    video = DepthVideo(out_dir / f"{source.stem}_depth.mp4", fps, hw, lo, hi)
+                meta = {
+                    "source": str(item.frame.source),
+                    "frame_index": item.frame.index,
+                    "checkpoint": checkpoint,
+                    "mode": "exact" if exact else "network-shape batch",
+                    "intrinsics_source": source_of(item.frame),
+                    "timing_s": {"compute": round(dt, 4)},
+                }
+                job = (predictor, item, raw, out_dir, meta, ply, ply_stride, viewer_points, video)
+                writes.append((item.frame, writers.submit(_write_frame, *job)))
+                while len(writes) > 2 * max(batch_size, workers):
+                    collect(writes.popleft())
+            while writes:
                 collect(writes.popleft())
-        while writes:
-            collect(writes.popleft())
-    bar.close()
-    if video is not None:
-        video.close()
+        finally:  # a run stopped by a bad frame still leaves a playable video
+            bar.close()
+            if video is not None:
+                video.close()
     seconds = time.perf_counter() - t_start
     shapes = sorted(
         f"{'x'.join(map(str, s))} {d}{' +K' if k else ''}" for s, d, k in predictor.signatures
