@@ -26,7 +26,12 @@ def official_recipe() -> ml_collections.ConfigDict:
 
     c.total_steps = 300_000
     # AdamW (REFERENCE 9.2): decoder lr 1e-4, encoder 1e-5, flat for 25 % then cosine to 1e-6.
+    # variant "official": as scripts/train.py really trains (one-step schedule lag, beta1
+    # cycled 0.95 -> 0.85 -> 0.95 after a first step at `b1`, DINOv2 no-decay groups decayed
+    # from step 2); "textbook": constant `b1`, no decay on norms/biases/embeddings
+    # (unidepth_jax/train/optim.py, README "Optimiser").
     c.optimizer = dict(
+        variant="official",
         lr=1e-4,
         lr_encoder=1e-5,
         lr_final=1e-6,
@@ -34,15 +39,23 @@ def official_recipe() -> ml_collections.ConfigDict:
         b1=0.9,
         b2=0.999,
         eps=1e-8,
-        cycle_b1=False,
         schedule="official",
         warmup_fraction=0.25,
         warmup_factor=1.0,
         paper_final_factor=0.1,
         clip_norm=1.0,
     )
+    # official=True trains with the official broadcast loss forms (how the released weights
+    # were trained); the default is the intended per-sample forms (README, "Losses").
+    # invariance_stride: 0 = the encoder's feature stride (14 ViT, 16 ConvNeXt); the official
+    # code hard-codes 14, wrong for ConvNeXt (a fixed bug; set 14 to reproduce it).
     c.loss = dict(
-        depth_weight=1.0, camera_weight=0.25, invariance_weight=0.1, silog_integrated=0.15
+        depth_weight=1.0,
+        camera_weight=0.25,
+        invariance_weight=0.1,
+        silog_integrated=0.15,
+        official=False,
+        invariance_stride=0,
     )
     # EMA every 10 steps, equal to the live weights for the first 7500 updates (REFERENCE 9.3).
     c.ema = dict(every=10, warmup_updates=7500, tau_updates=2000, decay=0.995)
@@ -60,5 +73,15 @@ def official_recipe() -> ml_collections.ConfigDict:
     c.checkpoint_every = 1000
     c.keep_checkpoints = 3
     c.async_checkpoints = True
-    c.distributed = False
+    # Multi-host (jax.distributed): enabled=True with empty fields auto-detects the cluster
+    # (Cloud TPU, Slurm, ...); otherwise give the coordinator "host:port", the number of
+    # processes and this process's id. heartbeat_timeout_s: how long the others wait for a
+    # dead process before they abort too (then restart all; the run resumes).
+    c.distributed = dict(
+        enabled=False,
+        coordinator_address="",
+        num_processes=0,
+        process_id=-1,
+        heartbeat_timeout_s=100,
+    )
     return c

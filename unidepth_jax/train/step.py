@@ -75,22 +75,39 @@ def loss_fn(
     compute_dtype: Any = jnp.float32,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Weighted sum of the three losses on a batch of 2n images (views of a sample adjacent)."""
-    image = batch["image"]
     if compute_dtype != jnp.float32:
         # Mixed precision: bf16 matmul operands, float32 params, activations and losses.
         cfg = dataclasses.replace(cfg, matmul_dtype="bfloat16")
-    out = UniDepthNet(cfg).apply({"params": params}, image)
+    out = UniDepthNet(cfg).apply({"params": params}, batch["image"])
+    return combine_losses(out, batch, lc, cfg.feature_stride)
+
+
+def combine_losses(
+    out: Mapping[str, jax.Array],
+    batch: Mapping[str, jax.Array],
+    lc: Mapping[str, Any],
+    feature_stride: int,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """(weighted total, terms) of the network outputs `out` on `batch`, in float32.
+
+    `lc["official"]`: average the official broadcast forms (B x B SILog, camera root per image
+    row, P x P invariance; REFERENCE 8) over the micro-batch instead of the per-sample losses.
+    `lc["invariance_stride"]`: feature-cell size in pixels for the invariance loss; 0 = the
+    encoder's stride (14 ViT, 16 ConvNeXt), 14 = the official hard-coded value.
+    """
+    official = bool(lc.get("official", False))
     f32 = lambda t: t.astype(jnp.float32)  # noqa: E731
-    hw = image.shape[1:3]
+    hw = batch["image"].shape[1:3]
     depth = losses.silog_loss(
         f32(out["depth"]),
         batch["depth"],
         batch["depth_mask"],
         batch["si"],
         integrated=lc["silog_integrated"],
+        official=official,
     ).mean()
     gt_rays, _ = geometry.generate_rays(batch["K"], hw)
-    camera = losses.camera_loss(f32(out["rays"]), gt_rays).mean()
+    camera = losses.camera_loss(f32(out["rays"]), gt_rays, official=official).mean()
     terms = {"depth": depth, "camera": camera}
     total = lc["depth_weight"] * depth + lc["camera_weight"] * camera
     if lc["invariance_weight"] > 0:
@@ -99,7 +116,8 @@ def loss_fn(
             batch["K"],
             batch["depth_mask"],
             batch["flip"],
-            downsample=cfg.feature_stride,
+            downsample=float(lc.get("invariance_stride", 0) or feature_stride),
+            official=official,
         ).mean()
         terms["invariance"] = inv
         total = total + lc["invariance_weight"] * inv
@@ -144,16 +162,12 @@ def train_step(
     def apply(s: TrainState) -> TrainState:
         updates, opt_state = tx.update(grads, s.opt_state, s.params)
         params = optax.apply_updates(s.params, updates)
-        do_ema = (s.step % tc["ema"]["every"]) == 0
-        decay = optim.ema_decay(s.ema_updates, tc["ema"])
-        ema = jax.tree.map(
-            lambda e, p: jnp.where(do_ema, decay * e + (1 - decay) * p, e), s.ema_params, params
-        )
+        ema, ema_updates = optim.ema_update(s.ema_params, params, s.step, s.ema_updates, tc["ema"])
         return s.replace(
             params=params,
             opt_state=opt_state,
             ema_params=ema,
-            ema_updates=s.ema_updates + do_ema.astype(jnp.int32),
+            ema_updates=ema_updates,
             bad_streak=jnp.zeros_like(s.bad_streak),
         )
 
@@ -166,6 +180,8 @@ def train_step(
         "loss": loss,
         "grad_norm": gnorm,
         "finite": finite.astype(jnp.float32),
+        # Read by the loop one step late (no host sync): the non-finite guard.
+        "nonfinite_streak": new.bad_streak,
         **{f"loss_{k}": v for k, v in terms.items()},
         **{
             f"lr_{k}": v
