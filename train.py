@@ -1,7 +1,8 @@
 """Train UniDepth V1.
 
     python train.py --config=configs/tiny.py --workdir=/tmp/tiny     # CPU, synthetic scenes
-    python train.py --config=configs/vit_l.py --workdir=gs://bucket/run --config.distributed=True
+    python train.py --config=configs/vit_l.py --workdir=gs://bucket/run \
+        --config.distributed.enabled=True     # on each host (TPU pod, Slurm, ...); README
 
 Restarting with the same --workdir resumes from its latest checkpoint. Any config field can be
 overridden on the command line, e.g. --config.total_steps=100 --config.loss.invariance_weight=0.

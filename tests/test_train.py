@@ -19,11 +19,18 @@ import optax
 import pytest
 from flax import traverse_util
 
+from unidepth_jax import geometry, losses
 from unidepth_jax.config import ModelConfig
 from unidepth_jax.data import pipeline
 from unidepth_jax.train import checkpoint as ckpt
 from unidepth_jax.train import optim
-from unidepth_jax.train.step import BATCH_KEYS, init_state, step_settings, train_step
+from unidepth_jax.train.step import (
+    BATCH_KEYS,
+    combine_losses,
+    init_state,
+    step_settings,
+    train_step,
+)
 
 ROOT = Path(__file__).parent.parent
 
@@ -82,7 +89,6 @@ def test_schedules():
         warmup_factor=1.0,
         lr_final=1e-6,
         paper_final_factor=0.1,
-        cycle_b1=True,
         b1=0.9,
     )
     s = optim.lr_schedule(1e-4, o, 300_000)
@@ -94,9 +100,20 @@ def test_schedules():
     b1 = optim.b1_schedule(o, 300_000)
     assert float(b1(0)) == pytest.approx(0.95) and float(b1(74_999)) == pytest.approx(0.85)
     assert float(b1(300_000)) == pytest.approx(0.95)
-    e = dict(warmup_updates=7500, tau_updates=2000, decay=0.995)
-    assert float(optim.ema_decay(7501, e)) == 0.0
-    assert float(optim.ema_decay(9501, e)) == pytest.approx(np.tanh(1.0) * 0.995, rel=1e-6)
+    # The official variant lags one update: update 0 uses AdamW's beta1, update 1 entry 0.
+    hp = optim.hyperparams(o | {"weight_decay": 0.1, "lr": 1e-4, "lr_encoder": 1e-5}, 300_000, True)
+    assert [round(float(hp.b1(c)), 6) for c in (0, 1, 75_000)] == [0.9, 0.95, 0.85]
+    assert [float(hp.weight_decay["enc_no_decay"](c)) for c in (0, 1)] == [0.0, pytest.approx(0.1)]
+    assert float(hp.weight_decay["dec_no_decay"](5)) == 0.0
+    tb = optim.hyperparams(
+        o | {"variant": "textbook", "weight_decay": 0.1, "lr": 1e-4, "lr_encoder": 1e-5},
+        300_000,
+        True,
+    )
+    assert float(tb.b1(1000)) == pytest.approx(0.9)
+    assert float(tb.weight_decay["enc_no_decay"](1000)) == 0.0
+    with pytest.raises(ValueError, match="optimizer.variant"):
+        optim.hyperparams(o | {"variant": "paperish", "weight_decay": 0.1}, 10, True)
 
 
 def test_weight_decay_and_frozen(tiny_a):
@@ -126,13 +143,20 @@ def test_weight_decay_and_frozen(tiny_a):
 def test_train_step_learns_and_guards(setup):
     cfg, params, c, batches, tx, tc, step = setup
     state = init_state(params, tx, jax.random.PRNGKey(0))
-    losses = []
+    losses, after = [], []
     for _ in range(3):
         state, m = step(state, batches[0])
         losses.append(float(m["loss"]))
+        after.append(jax.device_get(state.params))
         assert m["finite"] == 1.0
     assert losses[-1] < losses[0], losses  # same batch thrice: the loss must go down
     assert int(state.step) == 3 and int(state.bad_total) == 0
+    # EMA (every 10 steps from step 0, a copy during warm-up): still the params after step 1.
+    assert int(state.ema_updates) == 1
+    ema, live = jax.device_get(state.ema_params), after[-1]
+    for e, p1 in zip(jax.tree.leaves(ema), jax.tree.leaves(after[0])):
+        np.testing.assert_array_equal(e, p1)
+    assert any(np.any(e != p) for e, p in zip(jax.tree.leaves(ema), jax.tree.leaves(live)))
     # A non-finite batch skips the update and is counted.
     bad = dict(batches[1])
     bad["image"] = bad["image"].copy()
@@ -145,6 +169,67 @@ def test_train_step_learns_and_guards(setup):
         np.testing.assert_array_equal(a, b)
     state3, _ = step(state2, batches[1])
     assert int(state3.bad_streak) == 0 and int(state3.bad_total) == 1
+
+
+def test_bf16_train_step_within_band_of_float32(setup):
+    """The recipe default compute_dtype="bfloat16" (bf16 matmul operands, float32 params and
+    losses): one train step's loss, gradient norm and update stay within a band of float32
+    (measured: 1.9e-3, 1.8e-3 and 1.4e-2 relative), and really differ from it."""
+    cfg, params, c, batches, tx, tc, step32 = setup
+    step16 = jax.jit(
+        functools.partial(train_step, cfg=cfg, tx=tx, tc=tc | {"compute_dtype": "bfloat16"})
+    )
+    out = {}
+    for name, fn in (("float32", step32), ("bfloat16", step16)):
+        new, m = fn(init_state(params, tx, jax.random.PRNGKey(0)), batches[0])
+        delta = jax.tree.map(lambda a, b: np.asarray(a) - np.asarray(b), new.params, params)
+        out[name] = (float(m["loss"]), float(m["grad_norm"]), delta)
+    (l32, g32, d32), (l16, g16, d16) = out["float32"], out["bfloat16"]
+    flat = lambda t: np.concatenate([x.ravel() for x in jax.tree.leaves(t)])  # noqa: E731
+    loss_rel, gnorm_rel = abs(l16 - l32) / l32, abs(g16 - g32) / g32
+    upd_rel = float(np.linalg.norm(flat(d16) - flat(d32)) / np.linalg.norm(flat(d32)))
+    print(
+        f"\nbf16 vs float32 step: loss {loss_rel:.1e}, grad norm {gnorm_rel:.1e}, "
+        f"update {upd_rel:.1e} (relative)"
+    )
+    assert 1e-6 < loss_rel < 1e-2  # bf16 is really in use, and close
+    assert gnorm_rel < 1e-2
+    assert upd_rel < 5e-2
+
+
+def test_loss_config_switches(setup):
+    """loss.official=True trains on the official broadcast forms; loss.invariance_stride=14
+    is the official hard-coded stride (wrong for ConvNeXt's 16, which is the default)."""
+    _, _, _, batches, _, tc, _ = setup
+    b = {k: jnp.asarray(v) for k, v in batches[0].items()}
+    # Move view 1's principal point by 30 px (2 cells at stride 14, 1 at 16).
+    b["K"] = b["K"].at[1::2, 0, 2].add(30.0)
+    n, h, w = b["depth"].shape
+    rng = np.random.default_rng(0)
+    rays = rng.normal(size=(n, h, w, 3)).astype(np.float32)
+    out = {
+        "depth": b["depth"] * rng.uniform(0.5, 2.0, (n, 1, 1)).astype(np.float32) + 0.5,
+        "rays": jnp.asarray(rays / np.linalg.norm(rays, axis=-1, keepdims=True)),
+        "depth_features": jnp.asarray(rng.normal(size=(n, h // 14, w // 14, 8)), jnp.float32),
+    }
+    lc = tc["loss"]
+    _, ours = combine_losses(out, b, lc, 16)
+    _, official = combine_losses(out, b, lc | {"official": True}, 16)
+    _, stride14 = combine_losses(out, b, lc | {"invariance_stride": 14}, 16)
+    gt_rays, _ = geometry.generate_rays(b["K"], (h, w))
+    args = (out["depth"], b["depth"], b["depth_mask"], b["si"])
+    inv = (out["depth_features"], b["K"], b["depth_mask"], b["flip"])
+    want = {
+        "depth": losses.silog_loss(*args, official=True).mean(),
+        "camera": losses.camera_loss(out["rays"], gt_rays, official=True).mean(),
+        "invariance": losses.invariance_loss(*inv, downsample=16.0, official=True).mean(),
+    }
+    for k, v in want.items():
+        assert float(official[k]) == pytest.approx(float(v), rel=1e-6), k
+        assert float(ours[k]) != pytest.approx(float(v), rel=1e-4), k  # the forms differ
+    inv14 = losses.invariance_loss(*inv, downsample=14.0).mean()
+    assert float(stride14["invariance"]) == pytest.approx(float(inv14), rel=1e-6)
+    assert float(ours["invariance"]) != pytest.approx(float(inv14), rel=1e-4)
 
 
 def test_gradient_accumulation_matches_full_batch(setup):
@@ -167,19 +252,24 @@ SHARDED_SCRIPT = textwrap.dedent(
     import jax, numpy as np
     sys.path.insert(0, sys.argv[1])
     from test_train import tiny_config
+    import optax
     from unidepth_jax import checkpoints
     from unidepth_jax.data import pipeline
-    from unidepth_jax.train import optim, sharding
+    from unidepth_jax.train import sharding
     from unidepth_jax.train.step import BATCH_KEYS, init_state, step_settings, train_step
 
     assert jax.device_count() == 8
     cfg, params, _ = checkpoints.load_official(sys.argv[2])
     c = tiny_config()
     tc = step_settings(c)
-    tx = optim.make_optimizer(c.optimizer, params, c.total_steps)
+    # Clipped SGD: parameter changes are linear in the gradients, so summation-order noise
+    # in the sharded reductions stays at float32 rounding (Adam would amplify it).
+    tx = optax.chain(optax.clip_by_global_norm(1.0), optax.sgd(0.05))
     it = pipeline.make_train_iterator(c.data)
     batches = [{k: v for k, v in next(it).items() if k in BATCH_KEYS} for _ in range(3)]
     result = {}
+    init = [np.asarray(x) for x in jax.tree.leaves(params)]
+    np.savez(os.path.join(sys.argv[3], "init.npz"), *init)
     for name, devs, shape in (("single", jax.devices()[:1], dict(data=1, fsdp=1)),
                               ("mesh2x4", jax.devices(), dict(data=2, fsdp=4))):
         mesh = sharding.make_mesh(shape, devs)
@@ -228,25 +318,24 @@ def test_sharded_mesh_matches_single_device(tmp_path, env):
     info = json.loads(out.stdout.strip().splitlines()[-1])
     assert info["mesh2x4"]["n_sharded"] > 20  # FSDP really shards the big kernels
     a, b = np.load(tmp_path / "single.npz"), np.load(tmp_path / "mesh2x4.npz")
-    diff = np.concatenate([np.abs(a[k] - b[k]).ravel() for k in a])
+    p0 = np.load(tmp_path / "init.npz")
+    diff = max(float(np.abs(a[k] - b[k]).max()) for k in a)
+    moved = max(float(np.abs(a[k] - p0[k]).max()) for k in a)
     loss_rel = max(
         abs(x - y) / abs(x) for x, y in zip(info["single"]["losses"], info["mesh2x4"]["losses"])
     )
-    frac = float((diff > 1e-6).mean())
     print(
-        f"\n2x4 mesh vs 1 device, 3 AdamW steps: max |dparam| {diff.max():.1e}, "
-        f"{frac:.3%} of {diff.size} elements differ by > 1e-6, max loss rel diff "
-        f"{loss_rel:.1e}"
+        f"\n2x4 mesh vs 1 device, 3 clipped-SGD steps: max |dparam| {diff:.1e} (params "
+        f"moved up to {moved:.1e}), max loss rel diff {loss_rel:.1e}"
     )
-    # Sharded reductions change float32 summation order (~1e-7 relative in the gradients).
-    # Adam's first steps move each weight by ~lr * sign(g), so weights whose gradient is zero
-    # up to rounding noise can move differently: bounded by the decoder lr (1e-3) per step.
+    # Sharded reductions change the float32 summation order: ~1e-7 relative in the
+    # gradients, which SGD passes on without amplifying.
+    assert moved > 1e-3  # the steps really trained
     assert loss_rel < 1e-5
-    assert frac < 2e-3
-    assert diff.max() < 1e-3
+    assert diff < 1e-6
 
 
-def _train_cmd(workdir, steps=16, extra=()):
+def _train_cmd(workdir, steps=16, extra=(), log_every=1, checkpoint_every=4):
     return [
         sys.executable,
         str(ROOT / "train.py"),
@@ -254,8 +343,8 @@ def _train_cmd(workdir, steps=16, extra=()):
         f"--workdir={workdir}",
         f"--config.total_steps={steps}",
         "--config.eval_every=0",
-        "--config.log_every=1",
-        "--config.checkpoint_every=4",
+        f"--config.log_every={log_every}",
+        f"--config.checkpoint_every={checkpoint_every}",
         *extra,
     ]
 
@@ -327,6 +416,52 @@ def test_sigterm_checkpoints_and_exits(tmp_path, env):
     last = json.loads(log_file.read_text().splitlines()[-1])["step"]
     assert done[-1] == last, (done, last)  # checkpointed exactly where it stopped
     assert "preempted" in err
+
+
+def test_from_pretrained_workdir_returns_ema_params(tmp_path, tiny_a):
+    """A training workdir loads as its EMA params (ema=False: the raw ones)."""
+    from unidepth_jax.inference import UniDepthV1
+
+    _, params = tiny_a
+    c = tiny_config()
+    ckpt.write_config(tmp_path, c)
+    tx = optim.make_optimizer(c.optimizer, params, c.total_steps)
+    state = init_state(params, tx, jax.random.PRNGKey(0))
+    state = state.replace(ema_params=jax.tree.map(lambda p: p + 1.0, params))
+    mgr = ckpt.make_manager(tmp_path, keep=1, async_save=False)
+    ckpt.save(mgr, 5, state, None, force=True)
+    mgr.close()
+    ema = UniDepthV1.from_pretrained(tmp_path).params
+    raw = UniDepthV1.from_pretrained(tmp_path, ema=False).params
+    for e, r, p in zip(jax.tree.leaves(ema), jax.tree.leaves(raw), jax.tree.leaves(params)):
+        np.testing.assert_array_equal(np.asarray(e), np.asarray(p) + 1.0)
+        np.testing.assert_array_equal(np.asarray(r), np.asarray(p))
+
+
+def test_nonfinite_streak_stops_between_log_steps(tmp_path, env, tiny_a):
+    """Every step is guarded, not only logging steps: from a NaN-poisoned init every update
+    is skipped, and the run stops after max_nonfinite_streak (3) steps with a checkpoint,
+    long before the first log step (100)."""
+    from safetensors.numpy import load_file, save_file
+
+    init = tmp_path / "poisoned"
+    init.mkdir()
+    fixture = ROOT / "tests" / "fixtures" / "tiny_a"
+    (init / "config.json").write_text((fixture / "config.json").read_text())
+    sd = load_file(fixture / "model.safetensors")
+    sd["pixel_decoder.level_embeds"] = np.full_like(sd["pixel_decoder.level_embeds"], np.nan)
+    save_file(sd, init / "model.safetensors")
+    wd = tmp_path / "run"
+    extra = [f"--config.init={init}", "--config.max_nonfinite_streak=3"]
+    cmd = _train_cmd(wd, steps=60, extra=extra, log_every=100, checkpoint_every=1000)
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
+    assert r.returncode != 0
+    assert "TrainingError" in r.stderr and "3 consecutive steps" in r.stderr, r.stderr[-3000:]
+    done = _complete_checkpoints(wd)
+    # Streak 3 after step 3, read one step late: the checkpoint is at step 4 (never 60).
+    assert done == [4], done
+    _, p = ckpt.load_params(wd, ema=False)
+    assert np.isnan(np.asarray(p["pixel_decoder"]["level_embeds"])).all()  # nothing "fixed"
 
 
 def test_model_config_has_training_switches():

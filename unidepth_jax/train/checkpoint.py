@@ -5,6 +5,9 @@ Layout of a workdir:
     WORKDIR/checkpoints/<step>/  state/ (Orbax PyTree of TrainState) + data/ (Grain iterator)
 Orbax writes each step into a temporary directory and renames it when complete, so a
 killed run leaves only complete checkpoints behind; a restart resumes from the latest.
+On several hosts every process writes its shards of the state and its own data-iterator
+state (`data/process_<i>-of-<n>.json`); a checkpoint restores onto any mesh and any number
+of processes (see `restore`).
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from typing import Any
 import grain
 import jax
 import orbax.checkpoint as ocp
+from etils import epath
 
 CKPT_DIR = "checkpoints"
 
@@ -51,13 +55,42 @@ def save(
 def restore(
     mgr: ocp.CheckpointManager, abstract_state: Any, data_iter: Any | None, step: int | None = None
 ) -> tuple[Any, int]:
-    """Restore the latest (or `step`) checkpoint onto the shardings of `abstract_state`."""
+    """Restore the latest (or `step`) checkpoint onto the shardings of `abstract_state`.
+
+    The data iterator resumes from its own file when the checkpoint was written by as many
+    processes as now run; otherwise from the position any process saved, which is the same
+    for all: every process's batch k is its block of global batch k (data/pipeline.py).
+    """
     step = mgr.latest_step() if step is None else step
     args = {"state": ocp.args.StandardRestore(abstract_state)}
+    moved = None
     if data_iter is not None:
-        args["data"] = grain.checkpoint.CheckpointRestore(data_iter)
+        data_dir = epath.Path(mgr.directory) / str(step) / "data"  # local or gs://
+        own = data_dir / f"process_{jax.process_index()}-of-{jax.process_count()}.json"
+        if own.is_file():
+            args["data"] = grain.checkpoint.CheckpointRestore(data_iter)
+        else:
+            moved = _data_position(data_dir, data_iter, step)
     out = mgr.restore(step, args=ocp.args.Composite(**args))
+    if moved is not None:
+        data_iter.set_state(moved)
     return out["state"], step
+
+
+def _data_position(data_dir: epath.Path, data_iter: Any, step: int) -> dict:
+    """The saved data-iterator state of another process count, if it is a plain position."""
+    files = sorted(data_dir.glob("process_*-of-*.json"))
+    if not files:
+        raise FileNotFoundError(f"checkpoint step {step} has no data-iterator state in {data_dir}")
+    saved = json.loads(files[0].read_text())
+    if set(saved) != {"next_index"} or set(data_iter.get_state()) != {"next_index"}:
+        raise ValueError(
+            f"checkpoint step {step} was written by another number of processes "
+            f"({files[0].name}) with Grain worker processes; the data position cannot be moved "
+            f"to {jax.process_count()} processes. Resume with the original number of processes, "
+            "or run both with --config.data.num_workers=0."
+        )
+    return saved
 
 
 def abstract(tree: Any, shardings: Any) -> Any:
@@ -93,8 +126,15 @@ def load_params(workdir: str | Path, ema: bool = True, step: int | None = None) 
     if not steps:
         raise FileNotFoundError(f"{p / CKPT_DIR} holds no complete checkpoint yet")
     step = steps[-1] if step is None else step
+    path = p.absolute() / CKPT_DIR / str(step) / "state"
     with ocp.StandardCheckpointer() as reader:
-        state = reader.restore(p.absolute() / CKPT_DIR / str(step) / "state")
+        # Onto this process's first device, whatever mesh and hosts wrote it.
+        device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+        target = jax.tree.map(
+            lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=device),
+            reader.metadata(path).item_metadata,
+        )
+        state = reader.restore(path, target)
     return config, state["ema_params"] if ema else state["params"]
 
 

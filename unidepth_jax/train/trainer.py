@@ -11,18 +11,19 @@ import logging
 import resource
 import signal
 import time
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 from tqdm import tqdm
 
-from unidepth_jax import metrics as M
+from unidepth_jax import evaluation
 from unidepth_jax.config import ModelConfig
 from unidepth_jax.data import pipeline
-from unidepth_jax.inference import infer_core
+from unidepth_jax.inference import UniDepthV1
 from unidepth_jax.models.unidepth import init_params
 from unidepth_jax.train import checkpoint as ckpt
 from unidepth_jax.train import optim, sharding
@@ -37,9 +38,18 @@ class TrainingError(RuntimeError):
 
 
 class _Preemption:
-    """Turns SIGTERM into a flag the loop checks at step boundaries."""
+    """SIGTERM -> "checkpoint and stop", decided at a step boundary.
 
-    def __init__(self):
+    One process: a Python signal handler sets a flag the loop reads. Several: JAX's
+    preemption service (started by `jax.distributed.initialize`) catches SIGTERM on any host,
+    tells the others, and `reached_preemption_sync_point(step)` turns True on every host at
+    the same step (the first one all hosts have yet to finish), so all save that step and
+    exit. It costs no communication per step until a notice arrives. No Python handler then:
+    it would replace the service's.
+    """
+
+    def __init__(self, multi_process: bool):
+        self.multi = multi_process
         self.requested = False
         self._old = None
 
@@ -48,15 +58,60 @@ class _Preemption:
             self.requested = True
             log.warning("SIGTERM received: checkpointing at the next step and exiting")
 
-        try:
-            self._old = signal.signal(signal.SIGTERM, handler)
-        except ValueError:  # not the main thread: no signal handling
-            self._old = None
+        if not self.multi:
+            try:
+                self._old = signal.signal(signal.SIGTERM, handler)
+            except ValueError:  # not the main thread: no signal handling
+                self._old = None
         return self
+
+    def stop_at(self, step: int) -> bool:
+        """Whether to checkpoint `step` (just finished) and stop; same answer on all hosts."""
+        if self.multi:
+            self.requested = multihost_utils.reached_preemption_sync_point(step)
+        return self.requested
 
     def __exit__(self, *exc):
         if self._old is not None:
             signal.signal(signal.SIGTERM, self._old)
+
+
+def sync_hosts(name: str, timeout_s: int = 1800) -> None:
+    """Wait until every process gets here (no-op on one process).
+
+    Uses the coordination service, which waits as long as `timeout_s`: CPU collectives
+    (Gloo) give up when peers arrive more than 30 s apart, which uneven compile or restore
+    times easily exceed.
+    """
+    if jax.process_count() == 1:
+        return
+    from jax._src import distributed  # the client jax.distributed.initialize created
+
+    distributed.global_state.client.wait_at_barrier(f"unidepth_jax:{name}", timeout_s * 1000)
+
+
+def init_distributed(d: Any) -> None:
+    """`jax.distributed.initialize` from `config.distributed` (no-op unless enabled).
+
+    Empty coordinator fields: JAX auto-detects the cluster (Cloud TPU, Slurm, ...).
+    """
+    if isinstance(d, bool) or d is None:  # older configs: distributed=True/False
+        d = {"enabled": bool(d)}
+    if not d.get("enabled", False):
+        return
+    kwargs: dict[str, Any] = {
+        "heartbeat_timeout_seconds": int(d.get("heartbeat_timeout_s", 100) or 100)
+    }
+    if d.get("coordinator_address"):
+        n, pid = int(d.get("num_processes", 0)), int(d.get("process_id", -1))
+        if n < 1 or not 0 <= pid < n:
+            raise ValueError(
+                f"distributed.coordinator_address is set but num_processes={n}, "
+                f"process_id={pid}: give --config.distributed.num_processes=N and "
+                "--config.distributed.process_id=0..N-1 on each host"
+            )
+        kwargs.update(coordinator_address=d["coordinator_address"], num_processes=n, process_id=pid)
+    jax.distributed.initialize(**kwargs)
 
 
 def initial_params(config: Any, cfg: ModelConfig, rng: jax.Array) -> Any:
@@ -72,43 +127,49 @@ def initial_params(config: Any, cfg: ModelConfig, rng: jax.Array) -> Any:
 
 def evaluate(
     params: Any,
-    sources: dict[str, Any],
+    sources: Mapping[str, Any],
     cfg: ModelConfig,
     num_images: int,
     batch_size: int,
-    infer=None,
 ) -> dict[str, float]:
-    """Universal-setting metrics (predicted camera) over the first images of each source."""
-    infer = infer or jax.jit(functools.partial(infer_core, cfg=cfg))
+    """Universal-setting depth and camera metrics (predicted camera) of `params` over the
+    first `num_images` of each source, by `evaluation.evaluate_source` (as evaluate.py)."""
+    model = UniDepthV1(cfg, params)  # infers through the cached, jitted build_infer_fn
     out: dict[str, float] = {}
     for name, src in sources.items():
-        rows = []
-        for b in pipeline.eval_batches(src, batch_size=batch_size, limit=num_images):
-            pred = infer(params, jnp.asarray(b["rgb"]), None)
-            dm = M.depth_metrics(b["depth"], pred["depth"], b["eval_mask"])
-            cm = M.camera_metrics(b["K"], pred["intrinsics"])
-            rows.append(
-                {
-                    "silog": dm["silog"],
-                    "d1": dm["d1"],
-                    "arel": dm["arel"],
-                    "camera_arel": cm["ARel_C"],
-                }
-            )
-        agg = M.aggregate(rows)
-        out.update({f"{name}/{k}": float(v) for k, v in agg.items()})
+        agg, _ = evaluation.evaluate_source(
+            model, src, name, limit=num_images, batch_size=batch_size, points=False, progress=False
+        )
+        out.update({f"{name}/{k}": v for k, v in agg.items()})
     if sources:
-        for k in ("silog", "d1", "arel", "camera_arel"):
+        for k in ("silog", "d1", "arel", "ARel_C"):
             out[f"mean/{k}"] = float(np.mean([out[f"{n}/{k}"] for n in sources]))
     return out
 
 
-def train_and_evaluate(config: Any, workdir: str | Path) -> TrainState:
-    """Train `config` in `workdir`, resuming from its latest checkpoint if there is one."""
+def state_spec(config: Any, mesh: jax.sharding.Mesh) -> tuple[Any, TrainState, Any]:
+    """(optimizer, abstract TrainState, its shardings on `mesh`) of an experiment config."""
+    cfg = ModelConfig.from_dict(config.model)
+    rng = jax.random.PRNGKey(int(config.seed))
+    abstract_params = jax.eval_shape(lambda: init_params(cfg, rng))
+    tx = optim.make_optimizer(config.optimizer, abstract_params, int(config.total_steps))
+    abstract_state = jax.eval_shape(lambda p: init_state(p, tx, rng), abstract_params)
+    return tx, abstract_state, sharding.tree_shardings(abstract_state, mesh)
+
+
+def train_and_evaluate(
+    config: Any,
+    workdir: str | Path,
+    on_batch: Callable[[int, Mapping[str, np.ndarray]], None] | None = None,
+) -> TrainState:
+    """Train `config` in `workdir`, resuming from its latest checkpoint if there is one.
+
+    `on_batch(step, local_batch)` (optional) sees each process's host batch of every step
+    before it goes to the devices: to audit what each host reads.
+    """
     workdir = Path(workdir)
     # --- Setup ----------------------------------------------------------------------------
-    if config.get("distributed", False):
-        jax.distributed.initialize()
+    init_distributed(config.get("distributed", None))
     pi, pc = jax.process_index(), jax.process_count()
     is_main = pi == 0
     workdir.mkdir(parents=True, exist_ok=True)
@@ -124,16 +185,14 @@ def train_and_evaluate(config: Any, workdir: str | Path) -> TrainState:
         ckpt.write_config(workdir, config)
     writer = MetricWriter(workdir, enabled=is_main)
 
-    # --- Data -----------------------------------------------------------------------------
+    # --- Data: this process's shard of every global batch ---------------------------------
     data_iter = pipeline.make_train_iterator(config.data, pi, pc)
     eval_sources = pipeline.make_eval_sources(config.data) if config.eval_every else {}
 
     # --- State: fresh, from config.init, or resumed ---------------------------------------
     rng = jax.random.PRNGKey(int(config.seed))
-    abstract_params = jax.eval_shape(lambda: init_params(cfg, rng))
-    tx = optim.make_optimizer(config.optimizer, abstract_params, total)
-    abstract_state = jax.eval_shape(lambda p: init_state(p, tx, rng), abstract_params)
-    state_shardings = sharding.tree_shardings(abstract_state, mesh)
+    tx, abstract_state, state_shardings = state_spec(config, mesh)
+    sync_hosts("setup")
     mgr = ckpt.make_manager(
         workdir,
         keep=int(config.keep_checkpoints),
@@ -148,22 +207,42 @@ def train_and_evaluate(config: Any, workdir: str | Path) -> TrainState:
         start = 0
 
     # --- Compiled step --------------------------------------------------------------------
-    step_fn = jax.jit(
+    jitted_step = jax.jit(
         functools.partial(train_step, cfg=cfg, tx=tx, tc=tc),
         in_shardings=(state_shardings, sharding.batch_sharding(mesh)),
         out_shardings=(state_shardings, sharding.replicated(mesh)),
         donate_argnums=(0,),
     )
-    infer = jax.jit(functools.partial(infer_core, cfg=cfg))
+    compiled: dict[tuple, Any] = {}
+
+    def step_fn(state: TrainState, batch: dict[str, jax.Array]) -> tuple[TrainState, dict]:
+        # Compiled ahead for each batch shape, then all hosts start it together.
+        key = tuple((k, v.shape) for k, v in batch.items())
+        if key not in compiled:
+            compiled[key] = jitted_step.lower(state, batch).compile()
+            sync_hosts(f"compiled:{len(compiled)}")
+        return compiled[key](state, batch)
 
     def run_eval(at_step: int) -> None:
         params = state.ema_params if config.get("eval_ema", True) else state.params
-        ev = evaluate(params, eval_sources, cfg, config.eval_images, config.eval_batch_size, infer)
+        ev = evaluate(params, eval_sources, cfg, config.eval_images, config.eval_batch_size)
         writer.write(at_step, ev, prefix="eval")
         if is_main:
             tqdm.write(
                 f"[eval step {at_step}] "
                 + " ".join(f"{k}={v:.4g}" for k, v in ev.items() if k.startswith("mean/"))
+            )
+
+    def guard(at_step: int, metrics: Mapping[str, jax.Array]) -> None:
+        # The streak is replicated, so every host reaches the same decision.
+        streak = int(metrics["nonfinite_streak"])
+        if streak >= config.max_nonfinite_streak:
+            ckpt.save(mgr, step, state, data_iter, force=True)
+            mgr.wait_until_finished()
+            raise TrainingError(
+                f"{streak} consecutive steps had a non-finite loss or gradient (step "
+                f"{at_step}); updates were skipped and a checkpoint saved at step {step}. "
+                "Lower the learning rate, check the data, or use float32 compute."
             )
 
     if config.eval_every and start == 0:
@@ -180,40 +259,40 @@ def train_and_evaluate(config: Any, workdir: str | Path) -> TrainState:
     )
     t_last, n_last = time.perf_counter(), start
     step = start
-    with _Preemption() as preempt:
+    pending = None  # (step, metrics) of the step before: the guard reads it one step late
+    with _Preemption(multi_process=pc > 1) as preempt:
         while step < total:
             local = next(data_iter)
+            if on_batch is not None:
+                on_batch(step, local)
             batch = sharding.global_batch({k: local[k] for k in _BATCH_KEYS}, mesh)
             state, m = step_fn(state, batch)
             step += 1
             bar.update(1)
+            # Every step, without stalling dispatch: step `step` is already queued when the
+            # host waits for the previous step's streak.
+            if pending is not None:
+                guard(*pending)
+            pending = (step, m)
             last = step == total
             if step % config.log_every == 0 or last:
                 m = jax.device_get(m)
                 dt = time.perf_counter() - t_last
                 m["steps_per_s"] = (step - n_last) / dt
                 m["images_per_s"] = m["steps_per_s"] * images_per_step
-                streak, bad_total = (
-                    int(v) for v in jax.device_get((state.bad_streak, state.bad_total))
-                )
-                m["nonfinite_total"] = bad_total
+                m["nonfinite_total"] = int(jax.device_get(state.bad_total))
                 m["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
                 writer.write(step, m)
                 bar.set_postfix(loss=f"{m['loss']:.4f}", ips=f"{m['images_per_s']:.1f}")
                 t_last, n_last = time.perf_counter(), step
-                if streak >= config.max_nonfinite_streak:
-                    ckpt.save(mgr, step, state, data_iter, force=True)
-                    mgr.wait_until_finished()
-                    raise TrainingError(
-                        f"{streak} consecutive steps had a non-finite loss or gradient "
-                        f"(step {step}); updates were skipped and a checkpoint saved. Lower "
-                        "the learning rate, check the data, or use float32 compute."
-                    )
+            if last:
+                guard(*pending)
             if config.eval_every and (step % config.eval_every == 0 or last):
                 run_eval(step)
-            if step % config.checkpoint_every == 0 or last or preempt.requested:
+            stop = preempt.stop_at(step)
+            if step % config.checkpoint_every == 0 or last or stop:
                 ckpt.save(mgr, step, state, data_iter, force=True)
-            if preempt.requested:
+            if stop:
                 mgr.wait_until_finished()
                 log.warning("preempted at step %d; restart with the same workdir to resume", step)
                 break
