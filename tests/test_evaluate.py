@@ -8,11 +8,13 @@ from pathlib import Path
 
 import cv2
 import jax
+import pytest
 from test_train import tiny_config
 
+from unidepth_jax.data import pipeline
 from unidepth_jax.inference import UniDepthV1
 from unidepth_jax.train import checkpoint as ckpt
-from unidepth_jax.train import optim
+from unidepth_jax.train import optim, trainer
 from unidepth_jax.train.step import init_state
 
 ROOT = Path(__file__).parent.parent
@@ -63,3 +65,8 @@ def test_evaluate_cli_on_training_checkpoint(tmp_path, tiny_a):
     assert [p.name for p in pngs] == ["synthetic_indoor_000.png", "synthetic_indoor_001.png"]
     img = cv2.imread(str(pngs[0]))
     assert img.shape[0] >= 240 and img.shape[1] > 4 * img.shape[0]  # RGB | GT | pred | error
+    # The trainer's held-out evaluation is the same loop: the same numbers as evaluate.py.
+    sources = pipeline.make_eval_sources(c.data)
+    ev = trainer.evaluate(params, {"synthetic_indoor": sources["synthetic_indoor"]}, cfg, 3, 3)
+    for k in ("d1", "arel", "silog", "ARel_C"):
+        assert ev[f"synthetic_indoor/{k}"] == pytest.approx(agg[k], rel=1e-5), k
