@@ -462,7 +462,7 @@ def validate_experiment(config: Any) -> ModelConfig:
         if key in o:
             check_number(o, key, "config.optimizer", 0.0, integer=False, high=1.0)
     for key, v in dict(config["loss"]).items():
-        if isinstance(v, int | float):
+        if isinstance(v, int | float) and not isinstance(v, bool):  # switches such as `official`
             check_number(config["loss"], key, "config.loss", 0.0, integer=False)
     e = config["ema"]
     check_number(e, "every", "config.ema", 1, integer=True)
