@@ -30,7 +30,7 @@ VARIANTS = {
     "no_invariance": ["--config.loss.invariance_weight=0.0"],
     "no_stop_gradient": ["--config.model.camera_stop_gradient=False"],
 }
-KEYS = ("silog", "d1", "arel", "camera_arel")
+KEYS = ("silog", "d1", "arel", "ARel_C")
 
 
 def run(name: str, args: argparse.Namespace) -> float:
@@ -73,7 +73,7 @@ def summarize(out: Path, names: list[str], walls: dict[str, float]) -> None:
         ("loss", "training loss (total, smoothed)", True),
         ("mean/silog", "held-out SI_log (lower is better)", False),
         ("mean/d1", "held-out delta1 (higher is better)", False),
-        ("mean/camera_arel", "held-out camera ARel (lower is better)", False),
+        ("mean/ARel_C", "held-out camera ARel (lower is better)", False),
     )
     for key, title, log_y in plots:
         series = {}

@@ -105,11 +105,11 @@ def test_finetune_lowers_held_out_loss(tmp_path):
     rows = [json.loads(x) for x in (workdir / "metrics.jsonl").read_text().splitlines()]
     evals = {row["step"]: row for row in rows if row.get("split") == "eval"}
     before, after = evals[0], evals[STEPS]
-    keys = ("heldout/silog", "heldout/d1", "heldout/arel", "heldout/camera_arel")
+    keys = ("heldout/silog", "heldout/d1", "heldout/arel", "heldout/ARel_C")
     print("\nheld-out before/after:", {k: (round(before[k], 4), round(after[k], 4)) for k in keys})
     assert after["heldout/silog"] < before["heldout/silog"]
     assert after["heldout/d1"] > before["heldout/d1"]
-    assert after["heldout/camera_arel"] < before["heldout/camera_arel"]
+    assert after["heldout/ARel_C"] < before["heldout/ARel_C"]
     # What was trained: the training part of the folder, from the given checkpoint.
     config = json.loads((workdir / "config.json").read_text())
     assert config["init"] == str(fixture_path("tiny_a"))
