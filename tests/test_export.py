@@ -148,9 +148,7 @@ def test_minimal_venv_runs_artifact_equal_to_infer(artifacts, model, tmp_path):
             err = rel_err(got[k], ref[k])
             print(f"{out.name} {k}: max rel. error vs infer {err:.1e}")
             assert err <= EXPORT_TOL, (out.name, k, err)
-    np.testing.assert_allclose(
-        np.load(tmp_path / "out2.npz")["intrinsics"][1], K_B, rtol=1e-6
-    )
+    np.testing.assert_allclose(np.load(tmp_path / "out2.npz")["intrinsics"][1], K_B, rtol=1e-6)
 
 
 def test_manifest_and_files(artifacts, model):
