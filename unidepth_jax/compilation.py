@@ -80,9 +80,12 @@ def enable_cache(path: str | os.PathLike | None = None) -> Path | None:
 
 
 # XLA:CPU's YNNPACK fusions absorb element-wise producers of a matmul (e.g. the 49 shifted
-# taps of a depthwise conv before LayerNorm -> Linear) and then need each producer as its own
-# buffer; restricting them to plain dots and convolutions lets XLA fuse those producers.
-_CPU_INFERENCE = {
+# taps of a depthwise conv before LayerNorm -> Linear) and then keep each producer as its own
+# buffer for the backward pass; restricting them to plain dots and convolutions lets XLA fuse
+# those producers. ViT-S train step at 238x308, 2 images: temp 2.97 -> 1.88 GiB (no remat),
+# 1.28 -> 0.96 GiB (remat=blocks). Inference gains nothing from it (ViT-S and ViT-L within 1%
+# of the default, measured side by side) and compiles slower, so it is for training only.
+_CPU_TRAINING = {
     "xla_cpu_experimental_ynn_fusion_type": (
         "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT,LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION"
     ),
@@ -94,13 +97,17 @@ _CPU_REMAT = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}
 
 
 def xla_options(
-    kernels: str = "auto", remat: str = "none", backend: str | None = None
+    kernels: str = "auto",
+    remat: str = "none",
+    backend: str | None = None,
+    training: bool = False,
 ) -> dict[str, str] | None:
-    """Compiler options for a network function with these ModelConfig settings on `backend`."""
+    """Compiler options for a network function with these ModelConfig settings on `backend`
+    (None: XLA's defaults); `training` for a train step."""
     backend = backend or jax.default_backend()
-    if backend != "cpu" or kernels not in ("auto", "cpu"):
+    if backend != "cpu" or kernels not in ("auto", "cpu") or not training:
         return None
-    opts = dict(_CPU_INFERENCE)
+    opts = dict(_CPU_TRAINING)
     if remat != "none":
         opts.update(_CPU_REMAT)
     return opts

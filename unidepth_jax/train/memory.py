@@ -77,7 +77,7 @@ def build_step(config: Any, mesh: Mesh, total_steps: int | None = None):
         in_shardings=(state_shardings, sharding.batch_sharding(mesh)),
         out_shardings=(state_shardings, sharding.replicated(mesh)),
         donate_argnums=(0,),
-        compiler_options=compilation.xla_options(cfg.kernels, cfg.remat),
+        compiler_options=compilation.xla_options(cfg.kernels, cfg.remat, training=True),
     )
     return step_fn, tx, abstract_state, state_shardings
 
