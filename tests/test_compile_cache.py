@@ -50,6 +50,7 @@ def test_second_process_loads_from_cache(tmp_path):
     first = _run(str(cache), None)
     assert first["misses"] >= 1 and first["hits"] == 0
     assert any(cache.iterdir()), "nothing was written to the cache"
+    assert len(list((cache / "param_shapes").glob("*.json"))) == 1  # kept for the next load
     second = _run(str(cache), None)
     assert second["misses"] == 0 and second["hits"] >= 1, second
 
@@ -81,3 +82,33 @@ def test_explicit_choice_wins_over_later_defaults(tmp_path, monkeypatch):
         assert compilation.enable_cache(None) == tmp_path / "c"
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
+
+
+def test_param_shapes_kept_beside_the_cache(tmp_path):
+    """Loading traces the model's init once per config and model code; later processes read
+    the shapes from the cache folder; an unreadable file is traced and rewritten."""
+    import jax
+
+    from unidepth_jax import checkpoints, convert
+
+    cfg, params = checkpoints.load(fixture_path("tiny_a"))
+    want = {k: tuple(v.shape) for k, v in convert.traverse_util.flatten_dict(params).items()}
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        jax.config.update("jax_compilation_cache_dir", str(tmp_path))
+        convert._param_shapes.cache_clear()
+        assert convert.param_shapes(cfg) == want
+        (path,) = (tmp_path / "param_shapes").glob("*.json")
+        assert path == convert._shapes_file(cfg)
+        path.write_text(json.dumps([[["only"], [1]]]))  # what is on disk is what is read
+        convert._param_shapes.cache_clear()
+        assert convert.param_shapes(cfg) == {("only",): (1,)}
+        path.write_text("{not json")
+        convert._param_shapes.cache_clear()
+        assert convert.param_shapes(cfg) == want
+        assert json.loads(path.read_text())[0][0] == list(next(iter(want)))
+        jax.config.update("jax_compilation_cache_dir", None)  # cache off: nothing on disk
+        assert convert._shapes_file(cfg) is None
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+        convert._param_shapes.cache_clear()

@@ -20,8 +20,10 @@ from __future__ import annotations
 
 import argparse
 import functools
+import hashlib
 import importlib.util
 import json
+import os
 import re
 import sys
 import time
@@ -120,12 +122,41 @@ def official_shape(shape: tuple[int, ...], leaf: str) -> tuple[int, ...]:
 _expected_official_shape = official_shape  # older name, used by tests/test_configs.py
 
 
+def _shapes_file(cfg: ModelConfig) -> Path | None:
+    """Where the param shapes of `cfg` are kept beside the compilation cache (None: off)."""
+    root = jax.config.jax_compilation_cache_dir
+    if not root or "://" in str(root):
+        return None
+    # Keyed by the config and the model code, so an edited module never reads stale shapes.
+    h = hashlib.sha256(repr(cfg).encode())
+    for f in sorted((Path(__file__).parent / "models").glob("*.py")):
+        h.update(f.read_bytes())
+    return Path(root) / "param_shapes" / f"{h.hexdigest()[:40]}.json"
+
+
 @functools.lru_cache(maxsize=8)
 def _param_shapes(cfg: ModelConfig) -> tuple[tuple[tuple[str, ...], tuple[int, ...]], ...]:
+    # Tracing the model's init takes ~1 s on CPU, most of loading a checkpoint in a fresh
+    # process (`unidepth-jax predict`); the shapes are kept on disk with the compile cache.
     from unidepth_jax.models.unidepth import init_params
 
+    path = _shapes_file(cfg)
+    if path is not None and path.is_file():
+        try:
+            return tuple((tuple(k), tuple(v)) for k, v in json.loads(path.read_text()))
+        except (OSError, ValueError, TypeError):
+            pass  # unreadable: trace again and rewrite it
     tree = jax.eval_shape(lambda: init_params(cfg, jax.random.PRNGKey(0)))
-    return tuple((k, tuple(v.shape)) for k, v in traverse_util.flatten_dict(tree).items())
+    shapes = tuple((k, tuple(v.shape)) for k, v in traverse_util.flatten_dict(tree).items())
+    if path is not None:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(f".{os.getpid()}.tmp")
+            tmp.write_text(json.dumps([[list(k), list(v)] for k, v in shapes]))
+            os.replace(tmp, path)  # atomic: a concurrent reader sees all of it or nothing
+        except OSError:
+            pass
+    return shapes
 
 
 def param_shapes(cfg: ModelConfig) -> dict[tuple[str, ...], tuple[int, ...]]:
