@@ -79,3 +79,15 @@ def test_fixed_mode_and_small_bounds():
     for k in range(100):
         h, w = shapes.shape_for_step(0, k, c)
         assert h >= 42 and w >= 42 and h * w <= 6000 and h % 14 == w % 14 == 0
+
+
+def test_largest_shape_bounds_every_draw():
+    """The preflight's shape: no step of the continuous sampler draws more pixels, and the
+    policy reaches it (a small pixel range, so the largest is drawn within the steps)."""
+    c = default_data_config().shape.to_dict()
+    c.update(mode="continuous", pixels_min=20000, pixels_max=40000, height_min=3, width_min=3)
+    big = shapes.largest_shape(c)
+    drawn = {shapes.shape_for_step(0, k, c) for k in range(3000)}
+    assert max(h * w for h, w in drawn) == big[0] * big[1]
+    c.update(mode="buckets")
+    assert shapes.largest_shape(c) == max(shapes.auto_buckets(c), key=lambda s: s[0] * s[1])

@@ -103,7 +103,27 @@ def possible_shapes(
     else:
         rng = np.random.default_rng([_SHAPE_STREAM, int(seed), 0x0A11])
         found = {sample_official_shape(rng, c) for _ in range(draws)}
+        # The largest shapes sit at the sampler's upper size bound and are rare in draws
+        # (20000 draws missed 518x770, which 300000 steps of seed 13 reach): add them.
+        found.add(_continuous_largest(c))
     return sorted(found, key=lambda s: (-s[0] * s[1], s))
+
+
+def _continuous_largest(c: Mapping[str, Any], n: int = 200001) -> tuple[int, int]:
+    """The most-pixel shape of the official sampler: each ratio at its upper size bound."""
+    m = int(c["multiple"])
+    p_lo = min(c["pixels_min"], c["pixels_max"]) // (m * m)
+    p_hi = max(c["pixels_min"], c["pixels_max"]) // (m * m)
+    r = np.linspace(*c["ratio_bounds"], n)
+    wide = r > 1.0
+    lo = np.where(wide, np.maximum(c["height_min"], np.sqrt(p_lo / r)),
+                  np.maximum(c["width_min"], np.sqrt(p_lo * r)))  # fmt: skip
+    up = np.where(wide, np.sqrt(p_hi / r), np.sqrt(p_hi * r))
+    t = np.maximum(lo, up) * (1 - 1e-12)  # uniform(lo, up) stays below up
+    h = np.floor(np.where(wide, t, t / r))
+    w = np.floor(np.where(wide, t * r, t))
+    k = int(np.argmax(h * w))
+    return int(h[k]) * m, int(w[k]) * m
 
 
 def largest_shape(c: Mapping[str, Any]) -> tuple[int, int]:
