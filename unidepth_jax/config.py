@@ -462,13 +462,16 @@ def validate_experiment(config: Any) -> ModelConfig:
         if key in o:
             check_number(o, key, "config.optimizer", 0.0, integer=False, high=1.0)
     for key, v in dict(config["loss"]).items():
-        if isinstance(v, int | float):
+        # Switches (loss.official) are bools, which are ints to isinstance: not weights.
+        if isinstance(v, int | float) and not isinstance(v, bool):
             check_number(config["loss"], key, "config.loss", 0.0, integer=False)
     e = config["ema"]
     check_number(e, "every", "config.ema", 1, integer=True)
     for key in ("warmup_updates", "tau_updates"):
         check_number(e, key, "config.ema", 0, integer=True)
     check_number(e, "decay", "config.ema", 0.0, integer=False, high=1.0)
+    if "memory_budget_gb" in config:  # 0 = the device's own memory
+        check_number(config, "memory_budget_gb", "config", 0.0, integer=False)
     validate_data_config(config["data"])
     try:
         return ModelConfig.from_dict(config["model"])
