@@ -73,7 +73,7 @@ def test_official_json_configs_parse():
 
 
 def test_config_errors_are_clear():
-    with pytest.raises(ValueError, match="multiples of 14"):
+    with pytest.raises(ValueError, match="multiples of encoder.patch_size=14"):
         ModelConfig.from_dict({"image_shape": (460, 616)})
     with pytest.raises(ValueError, match="unknown EncoderConfig fields"):
         ModelConfig.from_dict({"encoder": {"embed_dims": 3}})
