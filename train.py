@@ -2,6 +2,7 @@
 
     python train.py --config=configs/tiny.py --workdir=/tmp/tiny     # CPU, synthetic scenes
     python train.py --config=configs/vit_l.py --workdir=gs://bucket/run \
+        --config.init=dinov2_vitl14_pretrain.pth \
         --config.distributed.enabled=True     # on each host (TPU pod, Slurm, ...); README
 
 Restarting with the same --workdir resumes from its latest checkpoint. Any config field can be
@@ -17,7 +18,8 @@ from ml_collections import config_flags
 
 from unidepth_jax import compilation
 from unidepth_jax.config import validate_experiment
-from unidepth_jax.train.trainer import train_and_evaluate
+from unidepth_jax.train.memory import MemoryBudgetError
+from unidepth_jax.train.trainer import require_init, train_and_evaluate
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file.")
 _WORKDIR = flags.DEFINE_string("workdir", None, "Where checkpoints and metrics go.")
@@ -53,11 +55,18 @@ def main(argv: list[str]) -> None:
         validate_experiment(_CONFIG.value)
     except ValueError as e:
         sys.exit(f"FATAL bad config: {e}")
+    try:  # before anything heavy is built: which weights to start from
+        require_init(_CONFIG.value)
+    except ValueError as e:
+        sys.exit(f"FATAL {e}")
     # Orbax logs every save at INFO through absl; keep the console for the progress bar.
     absl_logging.set_verbosity(absl_logging.WARNING)
     compilation.enable_cache(_CACHE.value)
     logging.getLogger("unidepth_jax").setLevel(logging.INFO)
-    train_and_evaluate(_CONFIG.value, _WORKDIR.value)
+    try:
+        train_and_evaluate(_CONFIG.value, _WORKDIR.value)
+    except MemoryBudgetError as e:  # the numbers and the knobs, not XLA's traceback
+        sys.exit(f"FATAL {e}")
 
 
 if __name__ == "__main__":

@@ -18,4 +18,10 @@ def get_config() -> ml_collections.ConfigDict:
         ),
         decoder=dict(hidden_dim=512, depths=(3, 2, 1), num_heads=8, expansion=4),
     )
+    # Without --config.init train.py stops and names this (--config.init=scratch: random).
+    config.init_from = (
+        "the released UniDepth checkpoint hf://lpiccinelli/unidepth-v1-cnvnxtl (or a local "
+        "copy of it). The official run started from an ImageNet-22k ConvNeXt-L, but backbone-"
+        "only files are read for DINOv2 only"
+    )
     return config

@@ -22,4 +22,10 @@ def get_config() -> ml_collections.ConfigDict:
         ),
         decoder=dict(hidden_dim=512, depths=(3, 2, 1), num_heads=8, expansion=4),
     )
+    # Without --config.init train.py stops and names this (--config.init=scratch: random).
+    config.init_from = (
+        "the DINOv2 ViT-S/14 backbone dinov2_vits14_pretrain.pth "
+        "(https://dl.fbaipublicfiles.com/dinov2/dinov2_vits14/dinov2_vits14_pretrain.pth, "
+        "github.com/facebookresearch/dinov2; the decoder starts fresh)"
+    )
     return config

@@ -467,3 +467,55 @@ def test_nonfinite_streak_stops_between_log_steps(tmp_path, env, tiny_a):
 def test_model_config_has_training_switches():
     cfg = ModelConfig.from_dict({"camera_stop_gradient": False})
     assert not cfg.camera_stop_gradient
+
+
+def test_preflight_refuses_a_step_over_the_budget(tmp_path, env):
+    """A device budget below the compiled step's estimate: train.py stops before training
+    with the numbers and the knobs (no traceback, no step, no checkpoint)."""
+    wd = tmp_path / "small"
+    cmd = _train_cmd(wd, steps=4, extra=["--config.memory_budget_gb=0.01"])
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
+    assert r.returncode != 0
+    err = r.stderr
+    assert "the train step does not fit" in err, err[-3000:]
+    assert "largest shape 56x70" in err and "0.0 GiB (config.memory_budget_gb)" in err
+    assert "1. rematerialisation: --config.model.remat=blocks" in err
+    assert "--config.grad_accum_steps" in err and "--config.mesh.fsdp" in err
+    assert "Traceback" not in err
+    assert not (wd / "metrics.jsonl").exists() and not _complete_checkpoints(wd)
+
+
+def test_oom_in_the_loop_checkpoints_and_reports(tmp_path, caplog):
+    """An allocation failure at step 3 (raised where XLA's would surface, before the step
+    runs) checkpoints the state after 3 steps with the data position of batch 3 and stops
+    with the knobs; the preflight's compile served every step (one compile logged)."""
+    from jax.errors import JaxRuntimeError
+
+    from unidepth_jax.train.memory import MemoryBudgetError
+    from unidepth_jax.train.trainer import train_and_evaluate
+
+    c = tiny_config()
+    c.total_steps, c.checkpoint_every, c.log_every = 6, 100, 100
+    c.async_checkpoints = False
+
+    def on_batch(step, local):
+        if step == 3:
+            raise JaxRuntimeError(
+                "RESOURCE_EXHAUSTED: Out of memory allocating 124780809728 bytes."
+            )
+
+    caplog.set_level("INFO", logger="unidepth_jax")
+    with pytest.raises(MemoryBudgetError) as info:
+        train_and_evaluate(c, tmp_path, on_batch=on_batch)
+    msg = str(info.value)
+    assert "Out of memory allocating 124780809728 bytes" in msg
+    assert "checkpointed the last good state at step 3" in msg
+    assert "--config.model.remat=blocks" in msg and "resume" in msg
+    assert _complete_checkpoints(tmp_path) == [3]
+    data = json.loads(next((tmp_path / "checkpoints" / "3" / "data").glob("*.json")).read_text())
+    assert data == {"next_index": 3}  # resumes with the batch that failed
+    compiles = [r.getMessage() for r in caplog.records if "compiled shape" in r.getMessage()]
+    assert len(compiles) == 1 and compiles[0].startswith("compiled shape 56x70 (1 of 1 shapes")
+    assert any(
+        "memory preflight at the largest shape 56x70" in r.getMessage() for r in caplog.records
+    )

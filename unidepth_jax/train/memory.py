@@ -82,9 +82,12 @@ def build_step(config: Any, mesh: Mesh, total_steps: int | None = None):
     return step_fn, tx, abstract_state, state_shardings
 
 
-def compile_step(config: Any, mesh: Mesh, hw: tuple[int, int], images: int):
-    """Compile the train step for `images` global images at `hw`; (compiled, StepMemory)."""
-    step_fn, _, abstract_state, _ = build_step(config, mesh)
+def compile_step(config: Any, mesh: Mesh, hw: tuple[int, int], images: int, built: Any = None):
+    """Compile the train step for `images` global images at `hw`; (compiled, StepMemory).
+
+    `built`: build_step's result, to compile the very step function the trainer calls.
+    """
+    step_fn, _, abstract_state, _ = built or build_step(config, mesh)
     compiled = step_fn.lower(abstract_state, abstract_batch(images, hw)).compile()
     return compiled, step_memory(compiled)
 
@@ -169,15 +172,27 @@ def knobs(config: Any, n_devices: int) -> str:
     return "\n".join(f"  {i + 1}. {line}" for i, line in enumerate(lines))
 
 
-def preflight(config: Any, mesh: Mesh, shape: tuple[int, int]) -> tuple[Any, str]:
+def budget(config: Any) -> tuple[int | None, str]:
+    """(bytes one device may use, where the number comes from): `config.memory_budget_gb`
+    when set (> 0), else what the device reports (device_memory)."""
+    gb = float(config.get("memory_budget_gb", 0) or 0)
+    if gb > 0:
+        return int(gb * GiB), "config.memory_budget_gb"
+    return device_memory()
+
+
+def preflight(
+    config: Any, mesh: Mesh, shape: tuple[int, int], built: Any = None
+) -> tuple[Any, str]:
     """Compile the step at `shape` (the policy's largest) and check it fits one device.
 
     Returns (compiled step, the estimate line); raises MemoryBudgetError when it cannot fit.
+    `built`: build_step's result, so the compiled step can be reused by the trainer.
     """
     images = int(config.data.global_batch_size) * int(config.data.num_copies)
     n_dev = mesh.devices.size
-    compiled, mem = compile_step(config, mesh, shape, images)
-    limit, source = device_memory()
+    compiled, mem = compile_step(config, mesh, shape, images, built)
+    limit, source = budget(config)
     per_dev = images / n_dev / int(config.grad_accum_steps)
     line = (
         f"memory preflight at the largest shape {shape[0]}x{shape[1]} ({per_dev:g} images per "
@@ -189,8 +204,19 @@ def preflight(config: Any, mesh: Mesh, shape: tuple[int, int]) -> tuple[Any, str
             raise MemoryBudgetError(
                 f"the train step does not fit: {line}.\nWays to make it fit:\n"
                 + knobs(config, n_dev)
+                + "\n(--config.preflight=False skips this check.)"
             )
     return compiled, line
+
+
+def oom_message(config: Any, n_devices: int, err: BaseException, saved: str) -> str:
+    """The MemoryBudgetError text for an allocation failure during training."""
+    first = next((ln for ln in str(err).splitlines() if ln.strip()), type(err).__name__)
+    return (
+        f"out of device memory during training: {first.strip()[:400]}\n{saved}\n"
+        "Ways to make it fit (then restart with the same --workdir to resume):\n"
+        + knobs(config, n_devices)
+    )
 
 
 def is_out_of_memory(err: BaseException) -> bool:

@@ -17,6 +17,15 @@ def official_recipe() -> ml_collections.ConfigDict:
     c.seed = 13
     c.model = dict()  # set by the experiment file
     c.init = ""  # a converted/official checkpoint or a DINOv2 backbone file to start from
+    # What the experiment should start from, named in the refusal when `init` is empty
+    # (configs/vit_l.py etc.); "" = random weights are fine (configs/tiny.py). `init=scratch`
+    # always means random weights.
+    c.init_from = ""
+    # Memory preflight (unidepth_jax/train/memory.py): compile the step for the largest shape
+    # the shape policy draws and refuse to start if it cannot fit one device.
+    # memory_budget_gb > 0 replaces what the device reports (e.g. to plan for a smaller card).
+    c.preflight = True
+    c.memory_budget_gb = 0.0
 
     # Data: the official pipeline (continuous per-batch shapes, ContextCrop views,
     # photometric augmentation) on the built-in synthetic scenes; point `data.datasets` at

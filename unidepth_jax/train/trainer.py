@@ -6,7 +6,6 @@ Sections: setup (devices, mesh, model) -> data -> state (init or resume) -> comp
 
 from __future__ import annotations
 
-import functools
 import logging
 import resource
 import signal
@@ -22,12 +21,12 @@ from tqdm import tqdm
 
 from unidepth_jax import evaluation
 from unidepth_jax.config import ModelConfig
-from unidepth_jax.data import pipeline
+from unidepth_jax.data import pipeline, shapes
 from unidepth_jax.inference import UniDepthV1
 from unidepth_jax.models.unidepth import init_params
 from unidepth_jax.train import checkpoint as ckpt
-from unidepth_jax.train import optim, sharding
-from unidepth_jax.train.step import TrainState, init_state, step_settings, train_step
+from unidepth_jax.train import memory, optim, sharding
+from unidepth_jax.train.step import TrainState, init_state
 from unidepth_jax.train.writer import MetricWriter
 
 log = logging.getLogger("unidepth_jax.train")
@@ -114,10 +113,26 @@ def init_distributed(d: Any) -> None:
     jax.distributed.initialize(**kwargs)
 
 
+SCRATCH = "scratch"  # --config.init=scratch: random weights, said explicitly
+
+
+def require_init(config: Any) -> None:
+    """Refuse to start a config that names its pretrained weights (`init_from`) without
+    `--config.init`: the official recipe starts from DINOv2 / a released checkpoint, and a
+    silent start from random weights wastes the run."""
+    wanted = config.get("init_from", "") or ""
+    if wanted and not (config.get("init", "") or ""):
+        raise ValueError(
+            f"this config starts from pretrained weights; pass --config.init=FILE with {wanted}\n"
+            f"or --config.init={SCRATCH} to train from random weights (not the official recipe)"
+        )
+
+
 def initial_params(config: Any, cfg: ModelConfig, rng: jax.Array) -> Any:
-    """Fresh params, or params from `config.init` (converted/official/DINOv2 checkpoint)."""
+    """Fresh params (no `config.init`, or `scratch`), or params from `config.init`
+    (converted/official/DINOv2 checkpoint)."""
     init = config.get("init", "") or ""
-    if not init:
+    if not init or init == SCRATCH:
         return init_params(cfg, rng)
     from unidepth_jax import checkpoints
 
@@ -168,6 +183,7 @@ def train_and_evaluate(
     before it goes to the devices: to audit what each host reads.
     """
     workdir = Path(workdir)
+    require_init(config)
     # --- Setup ----------------------------------------------------------------------------
     init_distributed(config.get("distributed", None))
     pi, pc = jax.process_index(), jax.process_count()
@@ -176,11 +192,40 @@ def train_and_evaluate(
     cfg = ModelConfig.from_dict(config.model)
     mesh = sharding.make_mesh(config.mesh)
     total = int(config.total_steps)
-    tc = step_settings(config)
     n_dev = mesh.devices.size
     images_per_step = config.data.global_batch_size * config.data.num_copies
     if images_per_step % n_dev:
         raise ValueError(f"{images_per_step} images per step do not split over {n_dev} devices")
+    micro = images_per_step // int(config.grad_accum_steps)
+    if images_per_step % int(config.grad_accum_steps) or micro % n_dev:
+        # A micro-batch smaller than the mesh would be resharded inside the step's scan.
+        raise ValueError(
+            f"a micro-batch of {images_per_step} / {config.grad_accum_steps} accumulation steps "
+            f"does not split over {n_dev} devices: lower --config.grad_accum_steps"
+        )
+    # The step as the preflight and benchmarks/train_step.py compile it (same options).
+    built = memory.build_step(config, mesh)
+    jitted_step, tx, abstract_state, state_shardings = built
+
+    # --- Memory preflight: compile the largest shape the policy can draw, before anything
+    # heavy is loaded; refuse a step that cannot fit (the compile is reused by the loop).
+    policy = config.data.shape
+    possible = shapes.possible_shapes(policy)  # largest first
+    n_shapes = len(possible)
+    about = "~" if policy["mode"] == "continuous" else ""  # continuous: shapes seen in draws
+    compiled: dict[tuple, Any] = {}
+    if config.get("preflight", True):
+        biggest = possible[0]
+        t0 = time.perf_counter()
+        exe, line = memory.preflight(config, mesh, biggest, built)
+        compiled[_batch_key(memory.abstract_batch(images_per_step, biggest))] = exe
+        if is_main:
+            log.info("%s", line)
+            log.info(
+                "compiled shape %dx%d (1 of %s%d shapes, %.1f s)",
+                *biggest, about, n_shapes, time.perf_counter() - t0,
+            )  # fmt: skip
+        sync_hosts("compiled:1")
     if is_main:
         ckpt.write_config(workdir, config)
     writer = MetricWriter(workdir, enabled=is_main)
@@ -191,7 +236,6 @@ def train_and_evaluate(
 
     # --- State: fresh, from config.init, or resumed ---------------------------------------
     rng = jax.random.PRNGKey(int(config.seed))
-    tx, abstract_state, state_shardings = state_spec(config, mesh)
     sync_hosts("setup")
     mgr = ckpt.make_manager(
         workdir,
@@ -206,20 +250,19 @@ def train_and_evaluate(
         state = jax.jit(lambda p: init_state(p, tx, rng), out_shardings=state_shardings)(params)
         start = 0
 
-    # --- Compiled step --------------------------------------------------------------------
-    jitted_step = jax.jit(
-        functools.partial(train_step, cfg=cfg, tx=tx, tc=tc),
-        in_shardings=(state_shardings, sharding.batch_sharding(mesh)),
-        out_shardings=(state_shardings, sharding.replicated(mesh)),
-        donate_argnums=(0,),
-    )
-    compiled: dict[tuple, Any] = {}
-
+    # --- Compiled step: once per batch shape (the preflight's is the first) --------------
     def step_fn(state: TrainState, batch: dict[str, jax.Array]) -> tuple[TrainState, dict]:
         # Compiled ahead for each batch shape, then all hosts start it together.
-        key = tuple((k, v.shape) for k, v in batch.items())
+        key = _batch_key(batch)
         if key not in compiled:
+            t0 = time.perf_counter()
             compiled[key] = jitted_step.lower(state, batch).compile()
+            if is_main:
+                h, w = batch["image"].shape[1:3]
+                log.info(
+                    "compiled shape %dx%d (%d of %s%d shapes, %.1f s)",
+                    h, w, len(compiled), about, n_shapes, time.perf_counter() - t0,
+                )  # fmt: skip
             sync_hosts(f"compiled:{len(compiled)}")
         return compiled[key](state, batch)
 
@@ -260,42 +303,59 @@ def train_and_evaluate(
     t_last, n_last = time.perf_counter(), start
     step = start
     pending = None  # (step, metrics) of the step before: the guard reads it one step late
-    with _Preemption(multi_process=pc > 1) as preempt:
-        while step < total:
-            local = next(data_iter)
-            if on_batch is not None:
-                on_batch(step, local)
-            batch = sharding.global_batch({k: local[k] for k in _BATCH_KEYS}, mesh)
-            state, m = step_fn(state, batch)
-            step += 1
-            bar.update(1)
-            # Every step, without stalling dispatch: step `step` is already queued when the
-            # host waits for the previous step's streak.
-            if pending is not None:
-                guard(*pending)
-            pending = (step, m)
-            last = step == total
-            if step % config.log_every == 0 or last:
-                m = jax.device_get(m)
-                dt = time.perf_counter() - t_last
-                m["steps_per_s"] = (step - n_last) / dt
-                m["images_per_s"] = m["steps_per_s"] * images_per_step
-                m["nonfinite_total"] = int(jax.device_get(state.bad_total))
-                m["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-                writer.write(step, m)
-                bar.set_postfix(loss=f"{m['loss']:.4f}", ips=f"{m['images_per_s']:.1f}")
-                t_last, n_last = time.perf_counter(), step
-            if last:
-                guard(*pending)
-            if config.eval_every and (step % config.eval_every == 0 or last):
-                run_eval(step)
-            stop = preempt.stop_at(step)
-            if step % config.checkpoint_every == 0 or last or stop:
-                ckpt.save(mgr, step, state, data_iter, force=True)
-            if stop:
-                mgr.wait_until_finished()
-                log.warning("preempted at step %d; restart with the same workdir to resume", step)
-                break
+    # The data position before the batch in flight (None once its step is done): an OOM
+    # checkpoint then resumes with that batch, not the one after it.
+    position = None
+    try:
+        with _Preemption(multi_process=pc > 1) as preempt:
+            while step < total:
+                position = data_iter.get_state()
+                local = next(data_iter)
+                if on_batch is not None:
+                    on_batch(step, local)
+                batch = sharding.global_batch({k: local[k] for k in _BATCH_KEYS}, mesh)
+                state, m = step_fn(state, batch)
+                step += 1
+                position = None
+                bar.update(1)
+                # Every step, without stalling dispatch: step `step` is already queued when the
+                # host waits for the previous step's streak.
+                if pending is not None:
+                    guard(*pending)
+                pending = (step, m)
+                last = step == total
+                if step % config.log_every == 0 or last:
+                    m = jax.device_get(m)
+                    dt = time.perf_counter() - t_last
+                    m["steps_per_s"] = (step - n_last) / dt
+                    m["images_per_s"] = m["steps_per_s"] * images_per_step
+                    m["nonfinite_total"] = int(jax.device_get(state.bad_total))
+                    m["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+                    writer.write(step, m)
+                    bar.set_postfix(loss=f"{m['loss']:.4f}", ips=f"{m['images_per_s']:.1f}")
+                    t_last, n_last = time.perf_counter(), step
+                if last:
+                    guard(*pending)
+                if config.eval_every and (step % config.eval_every == 0 or last):
+                    run_eval(step)
+                stop = preempt.stop_at(step)
+                if step % config.checkpoint_every == 0 or last or stop:
+                    ckpt.save(mgr, step, state, data_iter, force=True)
+                if stop:
+                    mgr.wait_until_finished()
+                    log.warning(
+                        "preempted at step %d; restart with the same workdir to resume", step
+                    )
+                    break
+    except Exception as err:
+        if not memory.is_out_of_memory(err):
+            raise
+        bar.close()
+        saved = _checkpoint_after_oom(mgr, step, state, data_iter, position)
+        mgr.close()
+        writer.close()
+        # The numbers and the knobs instead of XLA's traceback (train.py prints this line).
+        raise memory.MemoryBudgetError(memory.oom_message(config, n_dev, err, saved)) from None
     bar.close()
     mgr.wait_until_finished()
     mgr.close()
@@ -304,3 +364,26 @@ def train_and_evaluate(
 
 
 _BATCH_KEYS = ("image", "depth", "depth_mask", "K", "flip", "si")
+
+
+def _batch_key(batch: Mapping[str, Any]) -> tuple:
+    """What a compiled step is specialised to: each input's shape and dtype."""
+    return tuple(sorted((k, tuple(v.shape), np.dtype(v.dtype).name) for k, v in batch.items()))
+
+
+def _checkpoint_after_oom(
+    mgr: Any, step: int, state: TrainState, data_iter: Any, position: dict | None
+) -> str:
+    """Save `state` (the last good one unless the failed step consumed it); what happened."""
+    if mgr.latest_step() == step:
+        return f"the last good state (step {step}) is already checkpointed"
+    try:
+        if position is not None:
+            data_iter.set_state(position)
+        ckpt.save(mgr, step, state, data_iter, force=True)
+        mgr.wait_until_finished()
+        return f"checkpointed the last good state at step {step}"
+    except Exception as e:  # noqa: BLE001 (the failed step's donated buffers are gone)
+        last = mgr.latest_step()
+        where = f"the last checkpoint is step {last}" if last is not None else "no checkpoint yet"
+        return f"the state after step {step} was lost with the failed step ({e!r:.120}); {where}"
