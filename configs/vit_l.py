@@ -21,5 +21,16 @@ def get_config() -> ml_collections.ConfigDict:
             output_idx=(5, 12, 18, 24),
         ),
         decoder=dict(hidden_dim=512, depths=(3, 2, 1), num_heads=8, expansion=4),
+        # Recompute the attention matrices in the backward pass: the recipe's step (8 images,
+        # 2 accumulation steps, largest bucket 700x462) then needs 30.5 GiB on one device
+        # instead of 81.5 (compiled on CPU; README "Memory"), so it fits an 80 GB card.
+        remat="attention",
+    )
+    # Without --config.init train.py stops and names this (--config.init=scratch: random).
+    config.init_from = (
+        "the DINOv2 ViT-L/14 backbone dinov2_vitl14_pretrain.pth (as the official run; "
+        "https://dl.fbaipublicfiles.com/dinov2/dinov2_vitl14/dinov2_vitl14_pretrain.pth, "
+        "github.com/facebookresearch/dinov2; the decoder starts fresh), or the released "
+        "UniDepth checkpoint hf://lpiccinelli/unidepth-v1-vitl14 to fine-tune it"
     )
     return config

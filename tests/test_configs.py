@@ -1,5 +1,6 @@
 """Configs: official-parameter counts and key coverage of the released architectures."""
 
+import dataclasses
 import importlib.util
 import json
 from pathlib import Path
@@ -69,7 +70,9 @@ def test_official_json_configs_parse():
         assert back == cfg
     for manifest, ours in (("config_v1_vitl14", "vit_l"), ("config_v1_cnvnxtl", "convnext_l")):
         official = json.loads(fixture_path("manifests", f"{manifest}.json").read_text())["config"]
-        assert ModelConfig.from_official(official) == load_config(ours)
+        # remat is a training setting (configs/vit_l.py), not part of the official config.
+        ours_cfg = dataclasses.replace(load_config(ours), remat="none")
+        assert ModelConfig.from_official(official) == ours_cfg
 
 
 def test_config_errors_are_clear():
@@ -117,3 +120,69 @@ def test_every_config_is_a_complete_experiment(name):
         "data",
     ):
         assert key in c, key
+
+
+def _experiment(name):
+    from unidepth_jax.config import load_experiment
+
+    return load_experiment(CONFIGS / f"{name}.py")
+
+
+@pytest.mark.parametrize("name", ["vit_s", "vit_b", "vit_l", "convnext_l"])
+def test_released_architectures_need_init_or_scratch(name):
+    from unidepth_jax.train.trainer import require_init
+
+    c = _experiment(name)
+    with pytest.raises(ValueError, match="--config.init=scratch") as info:
+        require_init(c)
+    want = "hf://lpiccinelli/unidepth-v1-cnvnxtl" if name == "convnext_l" else "_pretrain.pth"
+    assert want in str(info.value)
+    c.init = "scratch"
+    require_init(c)  # explicit random weights are accepted
+    require_init(_experiment("tiny"))  # the tiny demo trains from random weights as before
+
+
+def test_train_py_without_init_stops_before_building(tmp_path):
+    """The user's command: train.py names the file to pass and exits before any compile."""
+    import subprocess
+    import sys
+
+    root = CONFIGS.parent
+    wd = tmp_path / "vl"
+    cmd = [sys.executable, str(root / "train.py"), f"--config={CONFIGS / 'vit_l.py'}"]
+    r = subprocess.run(cmd + [f"--workdir={wd}"], capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0
+    assert "dinov2_vitl14_pretrain.pth" in r.stderr and "dl.fbaipublicfiles.com" in r.stderr
+    assert "--config.init=scratch" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not wd.exists()  # stopped before the trainer made its workdir
+
+
+def test_scratch_init_is_random_weights():
+    """init=scratch is the fresh init (not read as a checkpoint path)."""
+    import jax
+
+    from unidepth_jax.models.unidepth import init_params
+    from unidepth_jax.train.trainer import initial_params
+
+    c = _experiment("tiny")
+    cfg = ModelConfig.from_dict(c.model)
+    rng = jax.random.PRNGKey(3)
+    c.init = "scratch"
+    ours = jax.tree.leaves(initial_params(c, cfg, rng))
+    ref = jax.tree.leaves(init_params(cfg, rng))
+    assert len(ours) == len(ref) > 0
+    for a, b in zip(ours, ref):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_recipe_shape_policy_compiles_a_few_shapes():
+    """The recipe's buckets: 200 steps draw all 6 shapes and no other; the official
+    continuous sampler draws a new shape nearly every step."""
+    from unidepth_jax.data import shapes
+
+    c = _experiment("vit_l")
+    policy = c.data.shape
+    assert policy.mode == "buckets"
+    assert shapes.distinct_shapes(c.seed, 200, policy) == len(shapes.possible_shapes(policy)) == 6
+    official = dict(policy.to_dict(), mode="continuous")
+    assert shapes.distinct_shapes(c.seed, 200, official) > 150
