@@ -91,7 +91,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     config = official_recipe()
     config.seed = 0
     config.init = a.get("init", "")
-    config.model = model
+    # remat as a field, so --config.model.remat=... (the memory preflight's first knob) works.
+    config.model = dict(model, remat=model.get("remat", "none"))
 
     holdout = float(a.get("holdout", 0.1))
     scale = float(a.get("depth_scale", 1000.0))

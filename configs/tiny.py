@@ -27,6 +27,7 @@ def get_config() -> ml_collections.ConfigDict:
             output_idx=(1, 2, 4, 5),
         ),
         decoder=dict(hidden_dim=64, depths=(2, 1, 1), num_heads=8, expansion=4),
+        remat="none",  # a field here, so --config.model.remat=... overrides it
         camera_stop_gradient=True,  # False: the "no stop-gradient" ablation
     )
 

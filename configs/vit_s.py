@@ -21,6 +21,7 @@ def get_config() -> ml_collections.ConfigDict:
             output_idx=(3, 6, 9, 12),
         ),
         decoder=dict(hidden_dim=512, depths=(3, 2, 1), num_heads=8, expansion=4),
+        remat="none",  # a field here, so --config.model.remat=attention|blocks overrides it
     )
     # Without --config.init train.py stops and names this (--config.init=scratch: random).
     config.init_from = (

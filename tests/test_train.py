@@ -473,7 +473,8 @@ def test_preflight_refuses_a_step_over_the_budget(tmp_path, env):
     """A device budget below the compiled step's estimate: train.py stops before training
     with the numbers and the knobs (no traceback, no step, no checkpoint)."""
     wd = tmp_path / "small"
-    cmd = _train_cmd(wd, steps=4, extra=["--config.memory_budget_gb=0.01"])
+    # 16 steps: the same step as test_kill9_resume_is_bitwise, a hit in the shared compile cache.
+    cmd = _train_cmd(wd, steps=16, extra=["--config.memory_budget_gb=0.01"])
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
     assert r.returncode != 0
     err = r.stderr
