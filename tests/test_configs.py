@@ -99,6 +99,8 @@ def test_every_config_is_a_complete_experiment(name):
     spec.loader.exec_module(mod)
     c = mod.get_config()
     cfg = ModelConfig.from_dict(c.model)
+    # The memory preflight's first knob, --config.model.remat=..., overrides existing fields only.
+    assert "remat" in c.model and "preflight" in c and "memory_budget_gb" in c
     settings = step_settings(c)
     assert settings["loss"]["invariance_weight"] == 0.1
     shapes = convert.param_shapes(cfg)
