@@ -17,12 +17,26 @@ def official_recipe() -> ml_collections.ConfigDict:
     c.seed = 13
     c.model = dict()  # set by the experiment file
     c.init = ""  # a converted/official checkpoint or a DINOv2 backbone file to start from
+    # What the experiment should start from, named in the refusal when `init` is empty
+    # (configs/vit_l.py etc.); "" = random weights are fine (configs/tiny.py). `init=scratch`
+    # always means random weights.
+    c.init_from = ""
+    # Memory preflight (unidepth_jax/train/memory.py): compile the step for the largest shape
+    # the shape policy draws and refuse to start if it cannot fit one device.
+    # memory_budget_gb > 0 replaces what the device reports (e.g. to plan for a smaller card).
+    c.preflight = True
+    c.memory_budget_gb = 0.0
 
-    # Data: the official pipeline (continuous per-batch shapes, ContextCrop views,
+    # Data: the official pipeline (per-batch shapes, ContextCrop views,
     # photometric augmentation) on the built-in synthetic scenes; point `data.datasets` at
     # real data (unidepth_jax/data/README.md). Official batch: 8 images = 4 samples x 2 views.
     c.data = default_data_config()
     c.data.global_batch_size = 4
+    # Shapes: XLA compiles once per shape, and the official continuous sampler draws a new
+    # one almost every step (167 distinct in 200 steps, seed 13). Buckets: the official draw
+    # snapped to 6 shapes spanning its ratio and pixel bounds (6 compiles in all).
+    # data.shape.mode="continuous" is the official sampler (README, "Training").
+    c.data.shape.mode = "buckets"
 
     c.total_steps = 300_000
     # AdamW (REFERENCE 9.2): decoder lr 1e-4, encoder 1e-5, flat for 25 % then cosine to 1e-6.
