@@ -5,6 +5,7 @@ the index along axis 0, so swapped keys and wrong transposes both show), materia
 when the converter reads it; ViT-L is never held whole.
 """
 
+import dataclasses
 import importlib.util
 import json
 import sys
@@ -335,7 +336,10 @@ def test_load_config_forms(tmp_path):
     ours = convert.load_config(CONFIGS / "vit_l.py")
     official = json.loads(fixture_path("manifests", "config_v1_vitl14.json").read_text())["config"]
     (tmp_path / "official.json").write_text(json.dumps(official))
-    assert convert.load_config(tmp_path / "official.json") == ours
+    # remat is a training setting of configs/vit_l.py, not part of the official config.
+    assert convert.load_config(tmp_path / "official.json") == dataclasses.replace(
+        ours, remat="none"
+    )
     (tmp_path / "ours.json").write_text(json.dumps(ours.to_dict()))
     assert convert.load_config(tmp_path / "ours.json") == ours
     meta = {"format": "unidepth-jax", "version": 1, "model": ours.to_dict()}
