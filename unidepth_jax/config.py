@@ -53,13 +53,6 @@ class EncoderConfig:
         return self.depth if self.kind == "vit" else sum(self.stage_depths)
 
     @property
-    def block_dims(self) -> tuple[int, ...]:
-        """Channel width of every block output (official `embed_dims`)."""
-        if self.kind == "vit":
-            return (self.embed_dim,) * self.depth
-        return tuple(d for d, n in zip(self.dims, self.stage_depths) for _ in range(n))
-
-    @property
     def is_dino(self) -> bool:
         """Whether class tokens are added to the patch tokens (official: DINO encoders only)."""
         return self.kind == "vit"

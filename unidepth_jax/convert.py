@@ -164,11 +164,6 @@ def param_shapes(cfg: ModelConfig) -> dict[tuple[str, ...], tuple[int, ...]]:
     return dict(_param_shapes(cfg))
 
 
-def official_key_map(cfg: ModelConfig) -> dict[str, tuple[str, ...]]:
-    """{official key: Flax path} for every Flax param of `cfg`."""
-    return {flax_path_to_official(p): p for p in param_shapes(cfg)}
-
-
 def unused_shapes(cfg: ModelConfig) -> dict[str, tuple[int, ...]]:
     """Shapes of the official never-read tensors for `cfg` (REFERENCE 12.2)."""
     e = cfg.encoder

@@ -188,13 +188,9 @@ def flat_resize(
 # ---------------------------------------------------------------------------------------
 
 
-def _normalize(v: jax.Array, eps: float = 1e-12) -> jax.Array:
-    return v / jnp.maximum(jnp.linalg.norm(v, axis=-1, keepdims=True), eps)
-
-
 def normalize(v: jax.Array, eps: float = 1e-12) -> jax.Array:
     """Unit vectors along the last axis, `v / max(|v|, eps)` as PyTorch's F.normalize."""
-    return _normalize(v, eps)
+    return v / jnp.maximum(jnp.linalg.norm(v, axis=-1, keepdims=True), eps)
 
 
 def generate_rays(K: jax.Array, hw: tuple[int, int]) -> tuple[jax.Array, jax.Array]:
@@ -210,7 +206,7 @@ def generate_rays(K: jax.Array, hw: tuple[int, int]) -> tuple[jax.Array, jax.Arr
     ry = v[None, :, None] * ify[:, None, None] + (-cy * ify)[:, None, None]
     rx = jnp.broadcast_to(rx, (K.shape[0], h, w))
     ry = jnp.broadcast_to(ry, (K.shape[0], h, w))
-    rays = _normalize(jnp.stack([rx, ry, jnp.ones_like(rx)], axis=-1))
+    rays = normalize(jnp.stack([rx, ry, jnp.ones_like(rx)], axis=-1))
     theta = jnp.arctan2(rays[..., 0], rays[..., 2])
     phi = jnp.arccos(jnp.clip(rays[..., 1], -1.0, 1.0))
     return rays, jnp.stack([theta, phi], axis=-1)

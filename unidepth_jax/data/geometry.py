@@ -78,11 +78,6 @@ def project(points: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return u, v
 
 
-def horizontal_fov_deg(K: np.ndarray, width: int) -> float:
-    """Horizontal field of view in degrees of a camera `width` pixels wide."""
-    return math.degrees(math.atan(K[0, 2] / K[0, 0]) + math.atan((width - K[0, 2]) / K[0, 0]))
-
-
 def map_pixels_a_to_b(
     u_a: np.ndarray,
     v_a: np.ndarray,

@@ -100,12 +100,6 @@ def abstract(tree: Any, shardings: Any) -> Any:
     )
 
 
-def is_workdir(path: str | Path) -> bool:
-    """Whether `path` is a training workdir with at least one complete checkpoint."""
-    p = Path(path)
-    return (p / "config.json").is_file() and (p / CKPT_DIR).is_dir()
-
-
 def write_config(workdir: str | Path, config: Any) -> None:
     """Write the experiment config as JSON (atomically) once per run."""
     p = Path(workdir) / "config.json"

@@ -194,9 +194,3 @@ def train_step(
 def _terms_like(lc: Mapping[str, Any]) -> dict[str, jax.Array]:
     names = ["depth", "camera"] + (["invariance"] if lc["invariance_weight"] > 0 else [])
     return {k: jnp.zeros(()) for k in names}
-
-
-def eval_forward(params: Any, image: jax.Array, cfg: ModelConfig) -> dict[str, jax.Array]:
-    """Predicted depth (B, H, W) and K (B, 3, 3) on already-normalised network inputs."""
-    out = UniDepthNet(cfg).apply({"params": params}, image)
-    return {"depth": out["depth"], "intrinsics": out["intrinsics"]}
