@@ -21,7 +21,6 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def run_one(config: str, runs: int, hw: tuple[int, int], batch: int, matmul: str) -> dict:
     """Benchmark one config in this process and return the numbers."""
-    import importlib.util
     import resource
     import time
 
@@ -29,14 +28,12 @@ def run_one(config: str, runs: int, hw: tuple[int, int], batch: int, matmul: str
     import jax.numpy as jnp
     import numpy as np
 
-    from unidepth_jax.config import ModelConfig
+    from unidepth_jax.config import ModelConfig, load_experiment
     from unidepth_jax.inference import build_infer_fn
     from unidepth_jax.models.unidepth import random_params
 
-    spec = importlib.util.spec_from_file_location(config, ROOT / "configs" / f"{config}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    cfg = ModelConfig.from_dict(dict(mod.get_config().model) | {"matmul_dtype": matmul})
+    model = load_experiment(ROOT / "configs" / f"{config}.py").model
+    cfg = ModelConfig.from_dict(dict(model) | {"matmul_dtype": matmul})
     params = random_params(cfg)
     n_params = sum(v.size for v in jax.tree.leaves(params))
     rng = np.random.default_rng(0)

@@ -14,7 +14,6 @@ A last `device` row times the jitted function alone on one batch at the network 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import tempfile
@@ -30,14 +29,11 @@ SIZES = [(480, 640), (720, 1280), (640, 480), (768, 1024), (375, 1242), (600, 60
 
 def make_model(config: str):
     """A `UniDepthV1` for `configs/<config>.py` with random weights."""
-    from unidepth_jax.config import ModelConfig
+    from unidepth_jax.config import ModelConfig, load_experiment
     from unidepth_jax.inference import UniDepthV1
     from unidepth_jax.models.unidepth import random_params
 
-    spec = importlib.util.spec_from_file_location(config, ROOT / "configs" / f"{config}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    cfg = ModelConfig.from_dict(mod.get_config().model)
+    cfg = ModelConfig.from_dict(load_experiment(ROOT / "configs" / f"{config}.py").model)
     return UniDepthV1(cfg, random_params(cfg))
 
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import importlib.util
 import os
 import re
 import sys
@@ -35,7 +34,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from unidepth_jax.config import ModelConfig  # noqa: E402
+from unidepth_jax.config import ModelConfig, load_experiment  # noqa: E402
 from unidepth_jax.models.unidepth import UniDepthNet, random_params  # noqa: E402
 
 _FORWARD = re.compile(r"^.*?UniDepthNet/")
@@ -81,11 +80,8 @@ def main() -> None:
     ap.add_argument("--top", type=int, default=25)
     args = ap.parse_args()
 
-    path = ROOT / "configs" / f"{args.config}.py"
-    spec = importlib.util.spec_from_file_location(args.config, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    cfg = ModelConfig.from_dict(dict(mod.get_config().model) | {"matmul_dtype": args.matmul})
+    model = load_experiment(args.config).model
+    cfg = ModelConfig.from_dict(dict(model) | {"matmul_dtype": args.matmul})
     params = random_params(cfg)
     x = jnp.asarray(np.random.default_rng(0).standard_normal((1, *cfg.image_shape, 3), np.float32))
     compiled = (

@@ -1,7 +1,6 @@
 """Configs: official-parameter counts and key coverage of the released architectures."""
 
 import dataclasses
-import importlib.util
 import json
 from pathlib import Path
 
@@ -10,17 +9,14 @@ import pytest
 from conftest import fixture_path
 
 from unidepth_jax import convert
-from unidepth_jax.config import ModelConfig
+from unidepth_jax.config import ModelConfig, load_experiment
 
 CONFIGS = Path(__file__).parent.parent / "configs"
 
 
 def load_config(name: str) -> ModelConfig:
     """ModelConfig of configs/<name>.py."""
-    spec = importlib.util.spec_from_file_location(name, CONFIGS / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return ModelConfig.from_dict(mod.get_config().model)
+    return ModelConfig.from_dict(load_experiment(CONFIGS / f"{name}.py").model)
 
 
 @pytest.mark.parametrize(
@@ -94,10 +90,7 @@ def test_every_config_is_a_complete_experiment(name):
     from unidepth_jax.train import optim
     from unidepth_jax.train.step import step_settings
 
-    spec = importlib.util.spec_from_file_location(name, CONFIGS / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    c = mod.get_config()
+    c = load_experiment(CONFIGS / f"{name}.py")
     cfg = ModelConfig.from_dict(c.model)
     # The memory preflight's first knob, --config.model.remat=..., overrides existing fields only.
     assert "remat" in c.model and "preflight" in c and "memory_budget_gb" in c
@@ -125,8 +118,6 @@ def test_every_config_is_a_complete_experiment(name):
 
 
 def _experiment(name):
-    from unidepth_jax.config import load_experiment
-
     return load_experiment(CONFIGS / f"{name}.py")
 
 
@@ -188,3 +179,19 @@ def test_recipe_shape_policy_compiles_a_few_shapes():
     assert shapes.distinct_shapes(c.seed, 200, policy) == len(shapes.possible_shapes(policy)) == 6
     official = dict(policy.to_dict(), mode="continuous")
     assert shapes.distinct_shapes(c.seed, 200, official) > 150
+
+
+def test_load_experiment_names_what_is_wrong(tmp_path):
+    """One loader for every config .py: a missing file or one without get_config() is a
+    ConfigError naming the file, and a bare name means the repository's configs/."""
+    from unidepth_jax.config import ConfigError
+
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_experiment(tmp_path / "nope.py")
+    (tmp_path / "empty.py").write_text("x = 1\n")
+    with pytest.raises(ConfigError, match=r"empty\.py defines no get_config\(\)"):
+        load_experiment(tmp_path / "empty.py")
+    (tmp_path / "broken.py").write_text("def get_config():\n    return 1 / 0\n")
+    with pytest.raises(ConfigError, match="get_config.. raised ZeroDivisionError"):
+        load_experiment(tmp_path / "broken.py")
+    assert load_experiment("tiny").model == load_experiment(CONFIGS / "tiny.py").model

@@ -7,7 +7,6 @@ mismatched and wrongly-scaled depth and K files of every malformed kind.
 """
 
 import copy
-import importlib.util
 import json
 import os
 import subprocess
@@ -24,21 +23,14 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from unidepth_jax import convert
-from unidepth_jax.config import ModelConfig, validate_experiment
+from unidepth_jax.config import ModelConfig, load_experiment, validate_experiment
 from unidepth_jax.data import pipeline, readers
 from unidepth_jax.data.readers import DataError
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def tiny_experiment():
-    spec = importlib.util.spec_from_file_location("tiny_cfg", ROOT / "configs" / "tiny.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.get_config()
-
-
-TINY = tiny_experiment()
+TINY = load_experiment(ROOT / "configs" / "tiny.py")
 TINY_MODEL = TINY.model.to_dict()
 
 wrong_value = st.one_of(

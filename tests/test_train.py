@@ -1,7 +1,6 @@
 """Training: optimiser recipe, train step semantics, sharding equivalence, kill -9 resume."""
 
 import functools
-import importlib.util
 import json
 import os
 import random
@@ -20,7 +19,7 @@ import pytest
 from flax import traverse_util
 
 from unidepth_jax import geometry, losses
-from unidepth_jax.config import ModelConfig
+from unidepth_jax.config import ModelConfig, load_experiment
 from unidepth_jax.data import pipeline
 from unidepth_jax.train import checkpoint as ckpt
 from unidepth_jax.train import optim
@@ -37,10 +36,7 @@ ROOT = Path(__file__).parent.parent
 
 def tiny_config():
     """configs/tiny.py, shortened for tests."""
-    spec = importlib.util.spec_from_file_location("tiny", ROOT / "configs" / "tiny.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    c = mod.get_config()
+    c = load_experiment(ROOT / "configs" / "tiny.py")
     c.total_steps = 12
     c.eval_every = 0
     c.log_every = 1

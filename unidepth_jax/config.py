@@ -13,7 +13,10 @@ import json
 import numbers
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    import ml_collections
 
 # Architecture of the DINOv2 variants the official code ships factories for (REFERENCE 4.1).
 _DINOV2 = {
@@ -24,6 +27,10 @@ _DINOV2 = {
 _CONVNEXT = {
     "convnext_large": dict(stage_depths=(3, 3, 27, 3), dims=(192, 384, 768, 1536)),
 }
+
+
+class ConfigError(ValueError):
+    """A config file cannot be found, loaded or parsed."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -411,22 +418,31 @@ def _make(cls: type, d: Mapping[str, Any]) -> Any:
     return cls(**_known(cls, d))
 
 
-def load_experiment(path: str | Path) -> Any:
-    """The `get_config()` ConfigDict of an experiment file (`configs/vit_l.py`), or of a name
-    in the repository's `configs/` folder (`"vit_l"`)."""
+def load_experiment(path: str | Path) -> ml_collections.ConfigDict:
+    """`get_config()` of an experiment file (`configs/vit_l.py`) or a `configs/` name (`vit_l`)."""
+    # The one place a config .py is imported (convert, finetune, tests, benchmarks); train.py
+    # and evaluate.py go through absl's config_flags, which also parses `file.py:args`.
     import importlib.util
 
     p = Path(path)
-    if not p.suffix:
+    if not p.suffix:  # a bare name: the repository's configs/ folder
         p = Path(__file__).resolve().parents[1] / "configs" / f"{p.name}.py"
     if not p.is_file():
-        raise FileNotFoundError(f"experiment config {path} not found (expected a .py file)")
+        raise ConfigError(f"config {path} does not exist (expected a .py file with get_config())")
     spec = importlib.util.spec_from_file_location(f"_unidepth_experiment_{p.stem}", p)
     module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    if not hasattr(module, "get_config"):
-        raise ValueError(f"{p} defines no get_config()")
-    return module.get_config()
+    try:
+        spec.loader.exec_module(module)
+    except Exception as e:  # a syntax error or a failing import in the user's file
+        raise ConfigError(f"cannot load config {p}: {type(e).__name__}: {e}") from e
+    if not callable(getattr(module, "get_config", None)):
+        raise ConfigError(f"config {p} defines no get_config()")
+    try:
+        return module.get_config()
+    except Exception as e:
+        raise ConfigError(
+            f"cannot load config {p}: get_config() raised {type(e).__name__}: {e}"
+        ) from e
 
 
 # --------------------------------------------------------------------------------------------

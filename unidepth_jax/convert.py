@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import functools
 import hashlib
-import importlib.util
 import json
 import os
 import re
@@ -36,7 +35,8 @@ import ml_dtypes
 import numpy as np
 from flax import traverse_util
 
-from unidepth_jax.config import ModelConfig
+# ConfigError lives in config.py (load_experiment raises it); convert.ConfigError is the same.
+from unidepth_jax.config import ConfigError, ModelConfig, load_experiment
 
 # Official tensors V1 never reads (REFERENCE 4.4, 12.3): kept aside as "extras" so an export
 # back to torch is complete, never turned into params.
@@ -57,10 +57,6 @@ _DTYPES = {
 
 class CheckpointMismatchError(ValueError):
     """A state dict does not match the model config; lists the offending keys."""
-
-
-class ConfigError(ValueError):
-    """A model config file cannot be found or parsed."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -598,16 +594,10 @@ def load_config(spec: Any) -> ModelConfig:
     if not path.is_file():
         raise ConfigError(f"config {path} does not exist")
     if path.suffix == ".py":
+        experiment = load_experiment(path)
         try:
-            mod_spec = importlib.util.spec_from_file_location(f"_unidepth_cfg_{path.stem}", path)
-            mod = importlib.util.module_from_spec(mod_spec)
-            mod_spec.loader.exec_module(mod)
-            model = mod.get_config().model
-        except Exception as e:
-            raise ConfigError(f"cannot load config {path}: {type(e).__name__}: {e}") from None
-        try:
-            return ModelConfig.from_dict(model)
-        except (TypeError, ValueError) as e:
+            return ModelConfig.from_dict(experiment.model)
+        except (AttributeError, KeyError, TypeError, ValueError) as e:
             raise ConfigError(f"config {path}: bad model section: {e}") from None
     try:
         d = json.loads(path.read_text())
