@@ -20,7 +20,7 @@ from flax import traverse_util
 from safetensors import safe_open
 from safetensors.numpy import load_file, save_file
 
-from unidepth_jax import checkpoints, convert
+from unidepth_jax import checkpoints, cli, convert
 from unidepth_jax.config import ModelConfig
 
 CONFIGS = Path(__file__).parent.parent / "configs"
@@ -384,7 +384,7 @@ def run_cli(*args: str) -> tuple[int, str]:
 
     err = io.StringIO()
     with contextlib.redirect_stderr(err):
-        code = convert.main([*map(str, args), "--no-progress"])
+        code = cli.main(["convert", *map(str, args), "--no-progress"])
     return code, err.getvalue()
 
 

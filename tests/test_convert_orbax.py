@@ -16,6 +16,7 @@ from flax import traverse_util
 from safetensors.numpy import load_file, save_file
 
 from unidepth_jax import checkpoints, convert
+from unidepth_jax import cli as unidepth_cli
 from unidepth_jax.inference import UniDepthV1
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -23,7 +24,7 @@ MODELS = ["tiny_a", "tiny_c"]
 
 
 def cli(*args) -> int:
-    return convert.main([*map(str, args), "--no-progress"])
+    return unidepth_cli.main(["convert", *map(str, args), "--no-progress"])
 
 
 def flat(tree) -> dict:

@@ -9,7 +9,7 @@ from conftest import fixture_path
 from flax import traverse_util
 from safetensors.numpy import load_file
 
-from unidepth_jax import checkpoints, convert
+from unidepth_jax import checkpoints, cli, convert
 
 torch = pytest.importorskip("torch", reason="torch is optional: only .bin/.pth need it")
 
@@ -33,8 +33,9 @@ def test_pth_with_wrapper_and_module_prefix(official, tiny_a, tmp_path):
     src = tmp_path / "ckpt.pth"
     torch.save({"model": {f"module.{k}": v for k, v in to_torch(official).items()}, "step": 3}, src)
     out = tmp_path / "out"
-    code = convert.main(
+    code = cli.main(
         [
+            "convert",
             str(src),
             str(out),
             "--config",

@@ -686,7 +686,7 @@ def load(
     raise CheckpointError(
         f"{path} is not a checkpoint folder: expected a converted checkpoint ({META_FILE} + "
         f"{PARAMS_DIR}/) or the official layout (config.json + model.safetensors or "
-        "pytorch_model.bin); convert single weight files with `python -m unidepth_jax.convert`"
+        "pytorch_model.bin); convert single weight files with `unidepth-jax convert`"
     )
 
 

@@ -1,12 +1,16 @@
-"""The `unidepth-jax` command: `predict` and `export` (more subcommands register in COMMANDS).
+"""The `unidepth-jax` command: `predict`, `export` and `convert` (subcommands register in COMMANDS).
 
     unidepth-jax predict INPUT... --ckpt DIR --out DIR [--intrinsics FILE|fx,fy,cx,cy] [--batch N]
     unidepth-jax predict VIDEO|FRAMES_DIR --shared-camera [--camera-frames N] --ckpt DIR --out DIR
     unidepth-jax export --ckpt DIR --shape H,W --batch B [--with-intrinsics] OUT
+    unidepth-jax convert SRC OUT [--config CONFIG] [--dtype float32|bfloat16|float16|keep]
+    unidepth-jax convert --to-torch DST CKPT
 
 Exit codes: 0 success, 1 some images failed, 2 usage error (bad arguments, bad intrinsics,
-no inputs, unreadable checkpoint). Each subcommand is a thin layer over `unidepth_jax.predict`
-and `unidepth_jax.export`; heavy imports happen only when a subcommand runs.
+no inputs, unreadable checkpoint or config). Each subcommand is a thin layer over
+`unidepth_jax.predict`, `unidepth_jax.export` and `unidepth_jax.convert` (whose
+`python -m unidepth_jax.convert` runs `convert` here); heavy imports happen only when a
+subcommand runs.
 """
 
 from __future__ import annotations
@@ -207,12 +211,90 @@ def run_export(a: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------------------
+# convert
+# ---------------------------------------------------------------------------------------
+
+
+def add_convert_args(p: argparse.ArgumentParser) -> None:
+    """Arguments of `convert` (also those of `python -m unidepth_jax.convert`)."""
+    p.add_argument(
+        "src",
+        help="SRC to convert (folder, weights file, hf://owner/name); "
+        "with --to-torch: the converted checkpoint CKPT",
+    )
+    p.add_argument("out", nargs="?", help="OUT converted checkpoint folder (not with --to-torch)")
+    p.add_argument(
+        "--to-torch",
+        metavar="DST",
+        help="export CKPT as DST.safetensors (or a "
+        "folder DST with config.json + model.safetensors)",
+    )
+    p.add_argument(
+        "--config",
+        help="configs/*.py, an official config.json or a unidepth.json "
+        "(default: the config.json beside the weights)",
+    )
+    p.add_argument(
+        "--dtype",
+        default=None,
+        choices=["float32", "bfloat16", "float16", "keep"],
+        help="params dtype (default: float32 when converting, keep when exporting)",
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
+    p.add_argument("--seed", type=int, default=0, help="decoder init seed (DINOv2 backbones)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run_convert(a: argparse.Namespace) -> int:
+    """`convert`: official/DINOv2 weights -> a converted folder, or back with --to-torch."""
+    from unidepth_jax import convert
+
+    progress = not a.no_progress
+    try:
+        if a.to_torch:
+            if a.out is not None:
+                raise UsageError("with --to-torch give exactly one positional argument, CKPT")
+            s = convert.export_torch(a.src, a.to_torch, dtype=a.dtype, progress=progress)
+            print(
+                f"exported {s['tensors']} tensors (incl. {len(s['extras'])} unused official) "
+                f"to {s['out']} in {s['seconds']:.1f} s"
+            )
+            return 0
+        if a.out is None:
+            raise UsageError("missing OUT: unidepth-jax convert SRC OUT")
+        s = convert.convert_checkpoint(
+            a.src,
+            a.out,
+            config=a.config,
+            dtype=a.dtype or "float32",
+            overwrite=a.overwrite,
+            seed=a.seed,
+            progress=progress,
+        )
+    # The converter's errors name the file and the problem; they are usage errors here
+    # (HubDownloadError is a RuntimeError, MissingDependencyError an ImportError).
+    except (OSError, ValueError, ImportError, RuntimeError) as e:
+        raise UsageError(str(e)) from e
+    print(
+        f"converted {s['tensors']} tensors ({s['params']:,} params), kept "
+        f"{len(s['extras'])} unused official tensors, dtype {s['dtype']}, in "
+        f"{s['seconds']:.1f} s -> {s['out']}"
+    )
+    return 0
+
+
 # Subcommand -> (help, add arguments, run). Others add their entries here.
 COMMANDS: dict[
     str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]
 ] = {
     "predict": ("depth, points and camera for image files", add_predict_args, run_predict),
     "export": ("serialise inference with jax.export (StableHLO)", add_export_args, run_export),
+    "convert": (
+        "official UniDepth V1 / DINOv2 checkpoints -> converted folders, or back (--to-torch)",
+        add_convert_args,
+        run_convert,
+    ),
 }
 
 

@@ -1,7 +1,8 @@
-"""Official PyTorch state dicts <-> Flax params, and the conversion CLI (REFERENCE 12).
+"""Official PyTorch state dicts <-> Flax params, and what the conversion CLI runs (REFERENCE 12).
 
-    python -m unidepth_jax.convert SRC OUT [--config CONFIG] [--dtype float32|bfloat16|keep]
-    python -m unidepth_jax.convert --to-torch OUT.safetensors CKPT
+    unidepth-jax convert SRC OUT [--config CONFIG] [--dtype float32|bfloat16|keep]
+    unidepth-jax convert --to-torch OUT.safetensors CKPT
+    (`python -m unidepth_jax.convert ...` is the same command; its arguments are in cli.py)
 
 SRC: an official folder (config.json + model.safetensors or pytorch_model.bin), one weights
 file (.safetensors, or .bin/.pth/.pt with torch installed; the config comes from --config or a
@@ -18,7 +19,6 @@ must be filled; every shape is checked. Tensors are read and converted one at a 
 
 from __future__ import annotations
 
-import argparse
 import functools
 import hashlib
 import json
@@ -625,7 +625,7 @@ def _config_from_mapping(d: dict, where: str) -> ModelConfig:
 
 
 # --------------------------------------------------------------------------------------------
-# The CLI
+# What `unidepth-jax convert` runs (arguments: unidepth_jax/cli.py)
 
 
 def convert_checkpoint(
@@ -777,79 +777,10 @@ class _Ticking:
         return out
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m unidepth_jax.convert",
-        description="Convert official UniDepth V1 / DINOv2 checkpoints to our Orbax folders, "
-        "or export a converted checkpoint back to an official (torch) state dict.",
-    )
-    p.add_argument(
-        "src",
-        help="SRC to convert (folder, weights file, hf://owner/name); "
-        "with --to-torch: the converted checkpoint CKPT",
-    )
-    p.add_argument("out", nargs="?", help="OUT converted checkpoint folder (not with --to-torch)")
-    p.add_argument(
-        "--to-torch",
-        metavar="DST",
-        help="export CKPT as DST.safetensors (or a "
-        "folder DST with config.json + model.safetensors)",
-    )
-    p.add_argument(
-        "--config",
-        help="configs/*.py, an official config.json or a unidepth.json "
-        "(default: the config.json beside the weights)",
-    )
-    p.add_argument(
-        "--dtype",
-        default=None,
-        choices=["float32", "bfloat16", "float16", "keep"],
-        help="params dtype (default: float32 when converting, keep when exporting)",
-    )
-    p.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
-    p.add_argument("--seed", type=int, default=0, help="decoder init seed (DINOv2 backbones)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    """CLI entry point; returns the exit status (2 with a one-paragraph error)."""
-    args = _parser().parse_args(argv)
-    progress = not args.no_progress
-    try:
-        if args.to_torch:
-            if args.out is not None:
-                raise ValueError("with --to-torch give exactly one positional argument, CKPT")
-            s = export_torch(args.src, args.to_torch, dtype=args.dtype, progress=progress)
-            print(
-                f"exported {s['tensors']} tensors (incl. {len(s['extras'])} unused official) "
-                f"to {s['out']} in {s['seconds']:.1f} s"
-            )
-            return 0
-        if args.out is None:
-            raise ValueError("missing OUT: python -m unidepth_jax.convert SRC OUT")
-        s = convert_checkpoint(
-            args.src,
-            args.out,
-            config=args.config,
-            dtype=args.dtype or "float32",
-            overwrite=args.overwrite,
-            seed=args.seed,
-            progress=progress,
-        )
-    except (OSError, ValueError, ImportError, RuntimeError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(
-        f"converted {s['tensors']} tensors ({s['params']:,} params), kept "
-        f"{len(s['extras'])} unused official tensors, dtype {s['dtype']}, in "
-        f"{s['seconds']:.1f} s -> {s['out']}"
-    )
-    return 0
-
-
 if __name__ == "__main__":
-    # Run the imported module's main, not this __main__ copy, so exception classes are shared.
-    from unidepth_jax.convert import main as _main
+    # `python -m unidepth_jax.convert ARGS` is `unidepth-jax convert ARGS`: one argument parser,
+    # in cli.py (the CLI layer imports this module, not the other way round). cli imports
+    # unidepth_jax.convert afresh, not this __main__ copy, so exception classes are shared.
+    from unidepth_jax.cli import main
 
-    sys.exit(_main())
+    sys.exit(main(["convert", *sys.argv[1:]]))
