@@ -1,4 +1,4 @@
-"""Evaluate a checkpoint with the paper's metrics (REFERENCE 11).
+"""Evaluate a checkpoint with the paper's metrics (docs/official_behaviour.md §7).
 
     python evaluate.py --ckpt=/tmp/tiny                               # synthetic val scenes
     python evaluate.py --config=configs/tiny.py --ckpt=DIR --camera=gt --dataset=synthetic_indoor

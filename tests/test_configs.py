@@ -52,7 +52,7 @@ def test_parameter_count_and_keys_match_official(ours, manifest):
 
 
 def test_vit_l_exact_count():
-    # REFERENCE 6.9: 347,004,802 official elements, of which mask_token (1024),
+    # docs/official_behaviour.md §1.10: 347,004,802 official elements, of which mask_token (1024),
     # register_tokens (1024) and the final norm (2048) are never read by V1.
     cfg = load_config("vit_l")
     n = sum(int(np.prod(s)) for s in convert.param_shapes(cfg).values())

@@ -105,7 +105,7 @@ def test_manifest_converts_and_back(name):
 
 
 def test_vit_l_state_dict_counts():
-    """REFERENCE 12.5: 698 tensors, 347,004,802 elements, four of them never read."""
+    """698 tensors, 347,004,802 elements, four never read (docs/official_behaviour.md §8.3)."""
     cfg = load_config("vit_l")
     sd = lazy_state_dict("config_v1_vitl14")
     assert len(sd) == 698
@@ -210,11 +210,12 @@ def test_block_chunks_and_wrappers():
     assert convert.unwrap_state_dict({"state_dict": {"a": 1}}) == {"a": 1}
 
 
-# ---- REFERENCE 9.5: the fresh decoder ----
+# ---- docs/official_behaviour.md §6.5: the fresh decoder ----
 
 
 def test_init_decoder_follows_reference_9_5():
-    """The fresh decoder (what init_params gives) has the official init of REFERENCE 9.5.
+    """The fresh decoder (what init_params gives) has the official init of
+    docs/official_behaviour.md §6.5.
 
     (That `init_decoder` equals `jax.jit(init_params)(rng)["pixel_decoder"]` bitwise was
     checked once; not repeated here because each of the two inits costs a ~10 s compile.)

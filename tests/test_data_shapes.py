@@ -15,7 +15,7 @@ def _uniform(rng, low, high):
 
 
 def _official_reference(rng):
-    """REFERENCE 10.2 written out literally, with the config's swapped bounds."""
+    """docs/official_behaviour.md §5.2 written out literally, with the config's swapped bounds."""
     ratio = _uniform(rng, 0.66, 2.0)
     p_lo, p_hi = 400000 // 196, 200000 // 196
     if ratio > 1:

@@ -26,7 +26,7 @@ def test_spherical_harmonics_match_official(geo):
 
 
 def test_spherical_harmonics_reference_table():
-    # REFERENCE 7.4 check vector; float64 values, float32 evaluation.
+    # docs/official_behaviour.md §3.6 check vector; float64 values, float32 evaluation.
     table = {
         0: 0.282094791774,
         1: -0.234529205713,
@@ -149,7 +149,7 @@ def test_pos_embed_interpolation(geo, tiny_a):
 
 
 def test_bicubic_kernel_weights():
-    """PyTorch's A=-0.75 cubic (REFERENCE 3.4), not JAX's Keys A=-0.5."""
+    """PyTorch's A=-0.75 cubic (docs/official_behaviour.md §3.3), not JAX's Keys A=-0.5."""
     a = -0.75
     k1 = lambda s: ((a + 2) * s - (a + 3)) * s * s + 1  # noqa: E731
     k2 = lambda s: ((a * s - 5 * a) * s + 8 * a) * s - 4 * a  # noqa: E731

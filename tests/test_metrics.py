@@ -233,7 +233,7 @@ def test_depth_batch_is_per_image(scene):
 
 
 def _torch_bilinear_no_aa(x: np.ndarray, out_h: int, out_w: int) -> np.ndarray:
-    """REFERENCE 3.2: half-pixel bilinear, source clamped at 0, 2 taps, no antialias."""
+    """Half-pixel bilinear, source clamped at 0, 2 taps, no AA (docs/official_behaviour.md §3.1)."""
 
     def taps(n_in, n_out):
         src = np.maximum((np.arange(n_out) + 0.5) * (n_in / n_out) - 0.5, 0.0)

@@ -83,8 +83,9 @@ def test_hyperparams_of_every_group_and_step(tiny_a):
 
 class OfficialEMA:
     """numpy model of the official `ExponentialMovingAverage` and how scripts/train.py calls
-    it (REFERENCE 9.3): update() after the optimiser step when step % interval == 0 (step
-    counted before its increment); decay from the update count before incrementing it."""
+    it (docs/official_behaviour.md §6.3): update() after the optimiser step when
+    step % interval == 0 (step counted before its increment); decay from the update count
+    before incrementing it."""
 
     def __init__(self, params, decay, update_after_step, tau):
         self.shadow = [np.array(p, np.float64) for p in params]

@@ -698,7 +698,7 @@ def load_for_training(
     Accepts any checkpoint `load` reads (its architecture must equal `cfg`'s), a single
     official weight file, or a DINOv2 backbone checkpoint (`dinov2_vit*14_pretrain.pth` /
     .safetensors): then the encoder comes from the file and the decoder is freshly
-    initialised (REFERENCE 9.5).
+    initialised (docs/official_behaviour.md §6.5).
     """
     path = Path(path)
     if path.is_dir() or is_hub_uri(path):

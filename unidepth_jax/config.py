@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     import ml_collections
 
-# Architecture of the DINOv2 variants the official code ships factories for (REFERENCE 4.1).
+# DINOv2 variants the official code ships factories for (docs/official_behaviour.md §1.1).
 _DINOV2 = {
     "dinov2_vits14": dict(embed_dim=384, depth=12, num_heads=6, output_idx=(3, 6, 9, 12)),
     "dinov2_vitb14": dict(embed_dim=768, depth=12, num_heads=12, output_idx=(3, 6, 9, 12)),
@@ -51,7 +51,7 @@ class EncoderConfig:
     dims: tuple[int, ...] = ()
     # Both: cumulative block counts that close each of the 4 decoder levels.
     output_idx: tuple[int, ...] = (5, 12, 18, 24)
-    # Official training runs the patch embedding under no_grad (REFERENCE 4.6).
+    # Official training runs the patch embedding under no_grad (docs/official_behaviour.md §1.3).
     freeze_patch_embed: bool = True
 
     @property
@@ -74,7 +74,7 @@ class DecoderConfig:
     num_heads: int = 8
     expansion: int = 4
     # LayerNorm epsilon inside the upsamplers' ConvNeXt blocks: 1e-5 at the official tip,
-    # 1e-6 in the very first release (REFERENCE 15.3).
+    # 1e-6 in the very first release (docs/official_behaviour.md §10).
     upsampler_ln_eps: float = 1e-5
 
 
@@ -97,7 +97,7 @@ class ModelConfig:
     # "blocks_save_dots" or "blocks" (see layers.REMAT_CHOICES). Inference is unaffected.
     remat: str = "none"
     # Official detaches on the camera path: class tokens into the camera head and rays into
-    # the depth head (REFERENCE 6.5, 6.6). False = the "no stop-gradient" ablation.
+    # the depth head (docs/official_behaviour.md §1.3). False = the "no stop-gradient" ablation.
     camera_stop_gradient: bool = True
     # Official bugs, reproducible for parity checks; both off means "fixed" (README).
     # The decoder sorts each level's (h, w): wrong for portrait network shapes.

@@ -1,4 +1,6 @@
-"""Official PyTorch state dicts <-> Flax params, and what the conversion CLI runs (REFERENCE 12).
+"""Official PyTorch state dicts <-> Flax params, and what the conversion CLI runs.
+
+Official behaviour: docs/official_behaviour.md §8.
 
     unidepth-jax convert SRC OUT [--config CONFIG] [--dtype float32|bfloat16|keep]
     unidepth-jax convert --to-torch OUT.safetensors CKPT
@@ -38,8 +40,8 @@ from flax import traverse_util
 # ConfigError lives in config.py (load_experiment raises it); convert.ConfigError is the same.
 from unidepth_jax.config import ConfigError, ModelConfig, load_experiment
 
-# Official tensors V1 never reads (REFERENCE 4.4, 12.3): kept aside as "extras" so an export
-# back to torch is complete, never turned into params.
+# Official tensors V1 never reads (docs/official_behaviour.md §8.3): kept aside as "extras" so an
+# export back to torch is complete, never turned into params.
 UNUSED_OFFICIAL_KEYS = (
     "pixel_encoder.mask_token",
     "pixel_encoder.register_tokens",
@@ -161,7 +163,7 @@ def param_shapes(cfg: ModelConfig) -> dict[tuple[str, ...], tuple[int, ...]]:
 
 
 def unused_shapes(cfg: ModelConfig) -> dict[str, tuple[int, ...]]:
-    """Shapes of the official never-read tensors for `cfg` (REFERENCE 12.2)."""
+    """Shapes of the official never-read tensors for `cfg` (docs/official_behaviour.md §8.3)."""
     e = cfg.encoder
     if e.kind == "vit":
         d = e.embed_dim
@@ -471,7 +473,9 @@ def state_dict_to_params(
 
 
 def init_decoder(cfg: ModelConfig, rng: jax.Array) -> dict:
-    """Fresh decoder params (REFERENCE 9.5): `init_params(cfg, rng)["pixel_decoder"]`.
+    """Fresh decoder params: `init_params(cfg, rng)["pixel_decoder"]`.
+
+    Official behaviour: docs/official_behaviour.md §6.5.
 
     Jitted so XLA drops the encoder's init and the forward pass that Flax's init runs:
     only the decoder's random draws are computed. Flax derives each param's key from the

@@ -1,4 +1,6 @@
-"""Zero-shot evaluation of a checkpoint on depth datasets with the paper's metrics (REFERENCE 11).
+"""Zero-shot evaluation of a checkpoint on depth datasets with the paper's metrics.
+
+Official behaviour: docs/official_behaviour.md §7.
 
 Each image goes through `UniDepthV1.infer` at the model's network shape (the training image
 shape, no test-time augmentation), with the predicted camera ("predicted", the universal

@@ -1,4 +1,6 @@
-"""Camera geometry, resampling and the spherical-harmonics basis (REFERENCE 3, 7).
+"""Camera geometry, resampling and the spherical-harmonics basis.
+
+Official behaviour: docs/official_behaviour.md §1.6, §3.
 
 Conventions: pinhole K in pixels, pixel centres at (j + 0.5, i + 0.5), camera axes x right,
 y down, z forward; depth is z-buffer depth. Images and ray maps are NHWC / (B, H, W, 3).
@@ -25,7 +27,10 @@ import numpy as np
 
 @functools.lru_cache(maxsize=256)
 def linear_weights(n_in: int, n_out: int, antialias: bool = True) -> np.ndarray:
-    """(n_out, n_in) bilinear half-pixel weights, optionally antialiased (REFERENCE 3.1/3.2)."""
+    """(n_out, n_in) bilinear half-pixel weights, optionally antialiased.
+
+    Official behaviour: docs/official_behaviour.md §3.1.
+    """
     c = n_in / n_out
     w = np.zeros((n_out, n_in), np.float64)
     if antialias and c > 1.0:
@@ -43,7 +48,7 @@ def linear_weights(n_in: int, n_out: int, antialias: bool = True) -> np.ndarray:
 
 @functools.lru_cache(maxsize=256)
 def align_corners_weights(n_in: int, n_out: int) -> np.ndarray:
-    """(n_out, n_in) bilinear weights with align_corners=True (REFERENCE 3.3)."""
+    """(n_out, n_in) bilinear weights with align_corners=True (docs/official_behaviour.md §3.2)."""
     scale = (n_in - 1) / (n_out - 1) if n_out > 1 else 0.0
     return _two_tap_weights([i * scale for i in range(n_out)], n_in)
 
@@ -62,7 +67,9 @@ def _two_tap_weights(sources: list[float], n_in: int) -> np.ndarray:
 
 @functools.lru_cache(maxsize=256)
 def torch_bicubic_weights(n_in: int, n_out: int, scale_factor: float) -> np.ndarray:
-    """(n_out, n_in) PyTorch bicubic (A=-0.75) weights driven by a scale factor (REFERENCE 3.4).
+    """(n_out, n_in) PyTorch bicubic (A=-0.75) weights driven by a scale factor.
+
+    Official behaviour: docs/official_behaviour.md §3.3.
 
     Taps outside the input are clamped to the border and the weights are not renormalised.
     """
@@ -239,9 +246,9 @@ def check_intrinsics(
     """Validate pinhole matrices (3, 3) or (B, 3, 3) on the host; raise a clear ValueError.
 
     A pinhole K is [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]: only those four numbers are read
-    (REFERENCE 3), so skew or another last row would be silently dropped and are refused.
-    Entries are bounded so that the float32 rays stay finite; with the image size `hw`, every
-    pixel's ray must lie within `MAX_RAY_SLOPE` of the axis.
+    (docs/official_behaviour.md §3.5), so skew or another last row would be silently dropped and are
+    refused. Entries are bounded so that the float32 rays stay finite; with the image size `hw`,
+    every pixel's ray must lie within `MAX_RAY_SLOPE` of the axis.
     """
     try:
         K = np.asarray(K)
@@ -290,7 +297,7 @@ def check_intrinsics(
 
 
 # ---------------------------------------------------------------------------------------
-# Real spherical harmonics (REFERENCE 7.4).
+# Real spherical harmonics (docs/official_behaviour.md §3.6).
 # ---------------------------------------------------------------------------------------
 
 
@@ -354,7 +361,7 @@ def spherical_harmonics(xyz: jax.Array, degree: int = 8) -> jax.Array:
 
 
 # ---------------------------------------------------------------------------------------
-# Sine positional encoding (REFERENCE 5.8).
+# Sine positional encoding (docs/official_behaviour.md §1.6).
 # ---------------------------------------------------------------------------------------
 
 

@@ -1,4 +1,6 @@
-"""Inference: the jitted functional core and the user-facing `UniDepthV1` (REFERENCE 2).
+"""Inference: the jitted functional core and the user-facing `UniDepthV1`.
+
+Official behaviour: docs/official_behaviour.md §2.
 
 `build_infer_fn(cfg)` returns a pure, jitted `infer_fn(params, rgb, intrinsics)`: rgb is a
 (B, H0, W0, 3) uint8 or float batch, intrinsics None or (B, 3, 3) in input pixels. It traces
@@ -83,7 +85,9 @@ class Letterbox:
 
 
 def normalize_image(rgb: jax.Array) -> jax.Array:
-    """Official value rule (REFERENCE 2.2): /255 if uint8 or max > 5, then ImageNet-normalise.
+    """Official value rule: /255 if uint8 or max > 5, then ImageNet-normalise.
+
+    Official behaviour: docs/official_behaviour.md §2.1.
 
     Normalisation happens only if the values lie in [0, 1]; already normalised input passes.
     Decisions are global over the whole batch, as in the official code.
@@ -127,7 +131,8 @@ def infer_core(
     if intrinsics is None:
         K_used = K_pred
     elif cfg.quirk_points_network_k:
-        K_used = K_net_gt  # official bug: network-frame K on the input grid (REFERENCE 2.11)
+        # Official bug: network-frame K on the input grid (docs/official_behaviour.md §2.3).
+        K_used = K_net_gt
     else:
         K_used = intrinsics.astype(jnp.float32)
     rays, angles = geometry.generate_rays(K_used, (h0, w0))

@@ -1,4 +1,6 @@
-"""UniDepth V1 training losses (REFERENCE 8): SILog depth, camera rays, geometric invariance.
+"""UniDepth V1 training losses: SILog depth, camera rays, geometric invariance.
+
+Official behaviour: docs/official_behaviour.md §4.
 
 Every loss is computed per sample (per image, or per pair of views) as the official code
 intends. The official implementation mixes samples through broadcasting (a B x B matrix for
@@ -64,7 +66,10 @@ def camera_loss(pred_rays: jax.Array, target_rays: jax.Array, official: bool = F
 
 
 def legacy_nearest_indices(n_in: int, n_out: int, scale: float | jax.Array) -> jax.Array:
-    """PyTorch legacy "nearest" source indices min(floor(i * scale), n_in - 1) (REFERENCE 3.5)."""
+    """PyTorch legacy "nearest" source indices min(floor(i * scale), n_in - 1).
+
+    Official behaviour: docs/official_behaviour.md §3.4.
+    """
     i = jnp.arange(n_out, dtype=jnp.float32)
     return jnp.minimum(jnp.floor(i * scale).astype(jnp.int32), n_in - 1)
 
@@ -102,7 +107,9 @@ def align_views(
     flip_b: jax.Array,
     downsample: float = 14.0,
 ) -> tuple[jax.Array, jax.Array]:
-    """Map view A's feature map (h, w, C) and mask (h, w) onto view B's grid (REFERENCE 8.4).
+    """Map view A's feature map (h, w, C) and mask (h, w) onto view B's grid.
+
+    Official behaviour: docs/official_behaviour.md §4.4.
 
     A is zoomed by fB/fA and shifted by the principal-point offset (in feature cells, K/14),
     after a horizontal flip if the two views' flips differ. Shapes stay static: the zoom and

@@ -1,4 +1,6 @@
-"""Evaluation metrics of UniDepth V1, at parity with the official evaluation (REFERENCE §11).
+"""Evaluation metrics of UniDepth V1, at parity with the official evaluation.
+
+Official behaviour: docs/official_behaviour.md §7.
 
 Layouts: depth maps and masks are (B, H, W); point maps are (B, H, W, 3) (NHWC, x y z in the
 last axis); intrinsics are (B, 3, 3) pinhole matrices in pixels. Every metric is computed per
@@ -128,7 +130,7 @@ def _trapz(y: jax.Array, x: jax.Array) -> jax.Array:
 
 
 # --------------------------------------------------------------------------------------------
-# Depth metrics (REFERENCE §11.4)
+# Depth metrics (docs/official_behaviour.md §7.3)
 # --------------------------------------------------------------------------------------------
 
 
@@ -203,7 +205,10 @@ def _depth_metrics_jit(gt, pred, mask, max_depth):
 def depth_metrics(
     gt: ArrayLike, pred: ArrayLike, mask: ArrayLike, max_depth: float | None = None
 ) -> dict[str, jax.Array]:
-    """Per-image depth metrics (B,) of gt (B,H,W) vs pred (B,h,w) over mask (B,H,W) (§11.4)."""
+    """Per-image depth metrics (B,) of gt (B,H,W) vs pred (B,h,w) over mask (B,H,W).
+
+    Official behaviour: docs/official_behaviour.md §7.3.
+    """
     gt = _squeeze_channel(jnp.asarray(gt, jnp.float32))
     pred = _squeeze_channel(jnp.asarray(pred, jnp.float32))
     mask = _squeeze_channel(jnp.asarray(mask, bool))
@@ -219,7 +224,7 @@ def _squeeze_channel(x):
 
 
 # --------------------------------------------------------------------------------------------
-# Point-cloud metrics (REFERENCE §11.5)
+# Point-cloud metrics (docs/official_behaviour.md §7.4)
 # --------------------------------------------------------------------------------------------
 
 
@@ -356,7 +361,10 @@ def subsample_for_points(
     mask: ArrayLike,
     pad_to_input: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Official pre-NN subsampling of (B,H,W,3) maps and (B,H,W) mask (nearest-exact, §11.5)."""
+    """Official pre-NN subsampling of (B,H,W,3) maps and (B,H,W) mask (nearest-exact).
+
+    Official behaviour: docs/official_behaviour.md §7.4.
+    """
     gt_points, pred_points = np.asarray(gt_points), np.asarray(pred_points)
     mask = np.asarray(_squeeze_channel(np.asarray(mask))).astype(bool)
     _, h, w = mask.shape
@@ -401,9 +409,10 @@ def camera_metrics(
     K_gt: ArrayLike, K_pred: ArrayLike, image_hw: tuple[int, int] | None = None
 ) -> dict[str, jax.Array]:
     """Per-image relative errors (B,) of predicted (B,3,3) intrinsics; ARel_C = their mean."""
-    # Neither the official code nor REFERENCE defines a camera error (the paper shows the camera
-    # only through depth/3D metrics with GT vs predicted K), so ARel_C is ours: the mean of
-    # |p - g| / |g| over fx, fy, cx, cy, as fractions. Principal-point errors are relative to
+    # Neither the official code nor the paper defines a camera error (the paper shows the camera
+    # only through depth/3D metrics with GT vs predicted K), so ARel_C is ours
+    # (docs/official_behaviour.md §7.7): the mean of |p - g| / |g| over fx, fy, cx, cy, as
+    # fractions. Principal-point errors are relative to
     # the GT cx, cy (about half the image size). FoV errors, in degrees, need the image size.
     K_gt, K_pred = jnp.asarray(K_gt, jnp.float32), jnp.asarray(K_pred, jnp.float32)
     params = {"fx": (0, 0), "fy": (1, 1), "cx": (0, 2), "cy": (1, 2)}
@@ -423,7 +432,7 @@ def camera_metrics(
 
 
 # --------------------------------------------------------------------------------------------
-# DIODE boundary refinement (REFERENCE §11.7, paper supplementary Algorithm 1)
+# DIODE boundary refinement (docs/official_behaviour.md §7.6, paper supplementary Algorithm 1)
 # --------------------------------------------------------------------------------------------
 
 
@@ -468,7 +477,7 @@ def diode_boundary_mask(
 
 
 # --------------------------------------------------------------------------------------------
-# Aggregation (REFERENCE §11.6)
+# Aggregation (docs/official_behaviour.md §7.5)
 # --------------------------------------------------------------------------------------------
 
 

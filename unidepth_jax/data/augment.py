@@ -1,6 +1,6 @@
 """Paired training views: context crops, flips, photometric jitter, normalisation (NumPy).
 
-Implements REFERENCE 10.3-10.7 for one sample and one batch shape (H, W):
+Implements docs/official_behaviour.md §5.3-5.7 for one sample and one batch shape (H, W):
 
 1. each of the `num_copies` views gets its own crop window (`crop_mode='official'`: the
    ContextCrop parametrisation with ctx ~ U(1/s, s), +-7 px shifts, acceptance test;
@@ -59,7 +59,9 @@ def official_context_window(
     max_attempts: int = 100,
     ctx_decay: float = 0.96,
 ) -> CropWindow:
-    """The official ContextCrop window for an (h0, w0) image and network shape (REFERENCE 10.3).
+    """The official ContextCrop window for an (h0, w0) image and network shape.
+
+    Official behaviour: docs/official_behaviour.md §5.3.
 
     ctx >= 1 zooms out (window larger than the image, zero padding), ctx < 1 zooms in. A
     window is rejected when the image covers less than `min_valid_fraction` of the padded
@@ -156,7 +158,7 @@ def sample_window(
             h0, w0, out_shape, rng, random_scale=aug["random_scale"], x_shift=aug["paper_x_shift"]
         )
     if mode == "none":
-        # The test-time window (REFERENCE 11.2): ctx = 1, no shift.
+        # The test-time window (docs/official_behaviour.md §7.1): ctx = 1, no shift.
         return official_context_window(
             h0, w0, out_shape, K, rng, random_scale=1.0, shift_px=0, max_attempts=1
         )
@@ -225,7 +227,7 @@ def apply_photometric(
             mean = _gray(x).mean(axis=(1, 2), keepdims=True)[..., None]
             x = np.clip(f * x + (1.0 - f) * mean, 0.0, 1.0)
         elif name == "saturation":
-            # The official recipe passes f / 2 (always desaturating), REFERENCE 10.6.
+            # Official: factor f / 2, always desaturating (docs/official_behaviour.md §5.6).
             s = f * aug["saturation_scale"]
             x = np.clip(s * x + (1.0 - s) * _gray(x)[..., None], 0.0, 1.0)
         elif name == "hue":

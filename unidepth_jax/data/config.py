@@ -1,7 +1,7 @@
 """Every knob of the data pipeline, as the `data` field of an experiment config.
 
-`default_data_config()` is the official recipe (REFERENCE 1.4, 10) on the built-in synthetic
-scenes; experiment files in `configs/` override fields, e.g.::
+`default_data_config()` is the official recipe (docs/official_behaviour.md §5) on the built-in
+synthetic scenes; experiment files in `configs/` override fields, e.g.::
 
     config.data = default_data_config()
     config.data.global_batch_size = 2
@@ -114,7 +114,7 @@ def default_data_config() -> ml_collections.ConfigDict:
         dataset_entry("synthetic", scene="outdoor", split="val", num_samples=200),
     ]
 
-    # Per-batch network shape (REFERENCE 10.2); see shapes.py for the three modes.
+    # Per-batch network shape (docs/official_behaviour.md §5.2); see shapes.py for the three modes.
     c.shape = ml_collections.ConfigDict(
         dict(
             mode="continuous",  # continuous | buckets | fixed
@@ -129,7 +129,7 @@ def default_data_config() -> ml_collections.ConfigDict:
         )
     )
 
-    # Augmentations (REFERENCE 1.4, 10.3-10.7), official probabilities.
+    # Augmentations (docs/official_behaviour.md §5.3-5.7), official probabilities.
     c.augment = ml_collections.ConfigDict(
         dict(
             crop_mode="official",  # official (ContextCrop) | paper (r ~ s^U[-1,1]) | none

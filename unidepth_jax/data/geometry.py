@@ -1,7 +1,7 @@
 """Pinhole-camera bookkeeping for the data path (NumPy only).
 
-Conventions (REFERENCE 10.4): K in pixels, pixel centres at (j + 0.5, i + 0.5), camera axes
-x right, y down, z forward, depth is z-buffer depth (not range).
+Conventions (docs/official_behaviour.md §5.4): K in pixels, pixel centres at (j + 0.5, i + 0.5),
+camera axes x right, y down, z forward, depth is z-buffer depth (not range).
 
 A training view is the original image seen through a crop window at offset (left, top) in
 original pixels, magnified by `zoom` (network pixels per original pixel), then optionally
@@ -12,7 +12,7 @@ flipped horizontally over the network width W:
 
 so K_view = flip(zoom * crop(K_orig)). Two views of one sample are therefore related by a
 pure zoom + translation (+ mirror when exactly one is flipped), which `map_pixels_a_to_b`
-recovers from the two K's alone, as the invariance loss does (REFERENCE 8.4).
+recovers from the two K's alone, as the invariance loss does (docs/official_behaviour.md §4.4).
 """
 
 from __future__ import annotations
@@ -130,7 +130,9 @@ def invariance_alignment(
     flip_b: bool = False,
     downsample: int = 14,
 ) -> dict[str, float | int]:
-    """The zoom and integer pad/crop offsets the invariance loss uses (REFERENCE 8.4).
+    """The zoom and integer pad/crop offsets the invariance loss uses.
+
+    Official behaviour: docs/official_behaviour.md §4.4.
 
     `grid_shape` is the (h, w) feature grid (network shape / downsample). View A's map is
     rescaled by `zoom` to (floor(h * zoom), floor(w * zoom)) and then padded (positive) or

@@ -7,7 +7,7 @@ Every reader returns, per index, a dict with
     depth      (H, W) float32 metres           0 = no measurement
     K          (3, 3) float32                  pinhole intrinsics in pixels of `rgb`
     eval_mask  (H, W) bool                     gt > 0, gt < max_depth, and the dataset's
-                                               evaluation crop (REFERENCE 11.3)
+                                               evaluation crop (docs/official_behaviour.md §7.2)
     dataset    str                             the dataset name
     min_depth, max_depth  float                the dataset's depth caps
     path       str                             the RGB file, for error messages and logs
@@ -37,9 +37,9 @@ NYUv2 (`NYUv2`), the BTS / "nyu_depth_v2" layout
 ``root/<scene>/rgb_00045.jpg`` and ``root/<scene>/sync_depth_00045.png`` (16-bit, mm),
 listed by a split file of ``rgb_path depth_path focal`` lines relative to ``root`` (a
 leading "/" is ignored), e.g. BTS's ``nyudepthv2_test_files_with_gt.txt`` with
-``root = .../official_splits/test``. K is the official NYU K (REFERENCE 11.3); the focal
-column is checked against it. Evaluation crop: Eigen, rows 45:H-9, cols 41:W-39
-(45:471, 41:601 on 480x640).
+``root = .../official_splits/test``. K is the official NYU K (docs/official_behaviour.md §7.2); the
+focal column is checked against it. Evaluation crop: Eigen, rows 45:H-9, cols 41:W-39 (45:471,
+41:601 on 480x640).
 
 KITTI (`KITTI`), the BTS Eigen layout
 -------------------------------------
@@ -50,7 +50,7 @@ KITTI (`KITTI`), the BTS Eigen layout
 dropped and counted in `num_without_depth`). K is `P_rect_02` (or `P_rect_03` for
 ``image_03``) of ``calib_root/<date>/calib_cam_to_cam.txt`` (raw KITTI's per-date calibration;
 `calib_root` defaults to `rgb_root`). Images and depth are first cropped bottom-centre to
-352x1216 (REFERENCE 11.2, K follows); evaluation crop `garg` (default) or `eigen`.
+352x1216 (docs/official_behaviour.md §7.1, K follows); evaluation crop `garg` (default) or `eigen`.
 """
 
 from __future__ import annotations
@@ -66,7 +66,8 @@ import cv2
 import numpy as np
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
-# NYUv2 RGB intrinsics of the NYU toolbox, as the official code uses (REFERENCE 11.3).
+# NYUv2 RGB intrinsics of the NYU toolbox, as the official code uses them
+# (docs/official_behaviour.md §7.2).
 NYU_K = np.array(
     [
         [518.85790117450188, 0.0, 325.58244941119034],
@@ -276,7 +277,7 @@ def _read_split_lines(split_file: str | os.PathLike) -> list[list[str]]:
 
 
 # ----------------------------------------------------------------------------------------
-# Evaluation crops (REFERENCE 11.3).
+# Evaluation crops (docs/official_behaviour.md §7.2).
 # ----------------------------------------------------------------------------------------
 
 

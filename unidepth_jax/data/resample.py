@@ -4,17 +4,17 @@ A view samples the original image at source position `x_src = (u + 0.5) / zoom +
 output column u (continuous coordinates, original pixel j covering [j, j + 1)), rows alike.
 Resampling straight from the original with that affine map, instead of cropping an integer
 window and resizing it to the network shape, makes the same `zoom` hold on both axes, so the
-K update of REFERENCE 10.4 is exact (the official crop-then-resize stretches x by W / width,
-which differs from H / height by up to half a crop pixel).
+K update of docs/official_behaviour.md §5.4 is exact (the official crop-then-resize stretches
+x by W / width, which differs from H / height by up to half a crop pixel).
 
 * Images: PIL-style bicubic (A = -0.5), antialiased by stretching the kernel by 1 / zoom when
-  downsampling, as torchvision's `antialias=True` resize of uint8 (REFERENCE 10.5), with
-  uint8 rounding. Taps outside the image are dropped and the weights renormalised; the view's
-  validity mask says where the window left the image.
-* Depth and masks: the "nearest valid corner" rule of REFERENCE 10.5: of the 4 integer
-  neighbours of the source position, take the closest one holding a value > 0, else 0. The
-  source position follows the half-pixel geometry above (exact with K) or, for parity with
-  the official pipeline, the align-corners geometry over the integer crop window.
+  downsampling, as torchvision's `antialias=True` resize of uint8 (docs/official_behaviour.md
+  §5.5), with uint8 rounding. Taps outside the image are dropped and the weights renormalised;
+  the view's validity mask says where the window left the image.
+* Depth and masks: the "nearest valid corner" rule of docs/official_behaviour.md §5.5: of the
+  4 integer neighbours of the source position, take the closest one holding a value > 0, else
+  0. The source position follows the half-pixel geometry above (exact with K) or, for parity
+  with the official pipeline, the align-corners geometry over the integer crop window.
 """
 
 from __future__ import annotations

@@ -1,4 +1,6 @@
-"""The per-batch network shape (REFERENCE 10.2), as a pure function of (seed, step).
+"""The per-batch network shape, as a pure function of (seed, step).
+
+Official behaviour: docs/official_behaviour.md §5.2.
 
 Every JAX process calls `shape_for_step(seed, step, constraints)` and gets the same (H, W)
 without talking to the others; a resumed run gets the shapes it would have had. Because JAX

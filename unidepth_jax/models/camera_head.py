@@ -1,4 +1,7 @@
-"""Camera head: class-token prompts attend to the encoder features and emit K (REFERENCE 6.5)."""
+"""Camera head: class-token prompts attend to the encoder features and emit K.
+
+Official behaviour: docs/official_behaviour.md §1.8.
+"""
 
 from __future__ import annotations
 

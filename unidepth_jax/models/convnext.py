@@ -1,4 +1,4 @@
-"""timm-style ConvNeXt encoder for UniDepth-C (REFERENCE 4.7).
+"""timm-style ConvNeXt encoder for UniDepth-C (docs/official_behaviour.md §1.2).
 
 Parameter tree mirrors the official `pixel_encoder.*` keys: `stem_0` (4x4/4 conv), `stem_1`
 (LayerNorm), `stages_{s}/downsample_{0,1}` (LayerNorm, 2x2/2 conv; stages 1..3 only) and

@@ -1,4 +1,7 @@
-"""The V1 decoder: level aggregation, embeddings, camera head and depth head (REFERENCE 6)."""
+"""The V1 decoder: level aggregation, embeddings, camera head and depth head.
+
+Official behaviour: docs/official_behaviour.md §1.7-1.9.
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Depth head: camera-prompted latents decoded in three stages (REFERENCE 6.6)."""
+"""Depth head: camera-prompted latents decoded in three stages (docs/official_behaviour.md §1.9)."""
 
 from __future__ import annotations
 

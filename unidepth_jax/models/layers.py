@@ -1,4 +1,4 @@
-"""Decoder building blocks shared by the camera and depth heads (REFERENCE 5).
+"""Decoder building blocks shared by the camera and depth heads (docs/official_behaviour.md §1.4).
 
 Module and parameter names mirror the official PyTorch tree (`norm`, `proj1`, `q`, `kv`,
 `ls1.gamma`, ...) so that checkpoint conversion is a mechanical renaming; a list index `i`
@@ -19,8 +19,8 @@ from jax import lax
 
 from unidepth_jax import geometry
 
-# Decoder Linear/Conv init of the official recipe (REFERENCE 9.5): N(0, 0.02), bias 0.
-# timm's trunc_normal_ truncates at +-2 absolute, i.e. effectively untruncated for std 0.02.
+# Decoder Linear/Conv init of the official recipe (docs/official_behaviour.md §6.5): N(0, 0.02),
+# bias 0. timm's trunc_normal_ truncates at +-2 absolute, i.e. effectively untruncated for std 0.02.
 dense_init = nn.initializers.normal(0.02)
 
 # Kernel families (ModelConfig.kernels): which implementation each op uses on a backend.
@@ -276,7 +276,7 @@ def head_mixing_attention(
 
     This is what the official V1 "Nystrom" blocks compute: xFormers' NystromAttention reads
     the second-to-last axis as the sequence, which there is the head axis, and with 128
-    landmarks >= #heads it takes its exact softmax branch (REFERENCE 5.5).
+    landmarks >= #heads it takes its exact softmax branch (docs/official_behaviour.md §1.5).
     """
     scale = 1.0 / math.sqrt(q.shape[-1])
     logits = policy.einsum("btid,btjd->btij", q * scale, k)

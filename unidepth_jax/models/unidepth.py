@@ -1,4 +1,7 @@
-"""The UniDepth V1 network: encoder + decoder on a normalised NHWC batch (REFERENCE 2.6, 8.1)."""
+"""The UniDepth V1 network: encoder + decoder on a normalised NHWC batch.
+
+Official behaviour: docs/official_behaviour.md §1, §4.1.
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""DINOv2 ViT encoder as used by UniDepth V1 (REFERENCE 4.1-4.5).
+"""DINOv2 ViT encoder as used by UniDepth V1 (docs/official_behaviour.md §1.1).
 
 Parameter tree mirrors the official `pixel_encoder.*` keys: `patch_embed/proj`, `cls_token`,
 `pos_embed`, `blocks_{i}/{norm1, attn/qkv, attn/proj, ls1, norm2, mlp/fc1, mlp/fc2, ls2}`.
@@ -78,8 +78,8 @@ def interpolate_pos_embed(
     """Resample the (1, 1+M*M, C) table to an h x w token grid exactly as DINOv2 does.
 
     PyTorch bicubic (A=-0.75, clamped taps) driven by scale factors (n + offset) / M, which is
-    not the same sampling grid as resizing to (h, w) (REFERENCE 4.2). The table is used
-    unchanged only for an M x M grid on a square input, as the official shortcut.
+    not the same sampling grid as resizing to (h, w) (docs/official_behaviour.md §1.1). The table is
+    used unchanged only for an M x M grid on a square input, as the official shortcut.
     """
     n = pos_embed.shape[1] - 1
     m = int(round(math.sqrt(n)))
@@ -108,7 +108,8 @@ class DinoViT(nn.Module):
         h, w = hh // p, ww // p
         tokens = PatchEmbed(cfg.embed_dim, p, policy, name="patch_embed")(x)
         if cfg.freeze_patch_embed:
-            # Official training computes the patch embedding under no_grad (REFERENCE 4.6).
+            # Official training computes the patch embedding under no_grad
+            # (docs/official_behaviour.md §1.3).
             tokens = jax.lax.stop_gradient(tokens)
         tokens = tokens.reshape(b, h * w, cfg.embed_dim)
         m = cfg.img_size // p

@@ -1,9 +1,11 @@
-"""Optimiser recipe (REFERENCE 9): parameter groups, schedules, AdamW, clipping, EMA.
+"""Optimiser recipe: parameter groups, schedules, AdamW, clipping, EMA.
+
+Official behaviour: docs/official_behaviour.md §6.
 
 `optimizer.variant` picks between two set-ups of the same AdamW (docs: README, "Optimiser"):
 
 - "official" (default): what the official `scripts/train.py` does, quirks included, since the
-  released weights were trained that way (REFERENCE 9.1-9.2, 13 #36):
+  released weights were trained that way (docs/official_behaviour.md §6.1-6.2, §9.1):
   * schedules lag one step: update 1 uses AdamW's constructor values (beta1 0.9, each group's
     initial lr and weight decay); update k >= 2 uses entry k - 2 of each schedule array;
   * beta1 is cycled 0.95 -> 0.85 (linear over the warm-up) -> 0.95 (cosine);
@@ -34,7 +36,7 @@ GROUPS = ("enc_decay", "enc_no_decay", "dec_decay", "dec_no_decay")
 # The official beta1 cycle (hard-coded in scripts/train.py; `cycle_betas` defaults to true).
 B1_CYCLE = (0.95, 0.85, 0.95)
 
-# Official no-decay keywords of the decoder and of the DINOv2 encoder (REFERENCE 9.1).
+# Official no-decay keywords, decoder and DINOv2 encoder (docs/official_behaviour.md §6.1).
 _NO_DECAY_WORDS = ("latents_pos", "level_embeds", "cls_token", "pos_embed")
 # Flax leaf names of the official ".bias", ".gamma" (LayerScale / ConvNeXt) and LN weights.
 _NO_DECAY_LEAVES = ("bias", "gamma", "scale")
@@ -224,9 +226,12 @@ def current_lrs(o: Mapping[str, Any], count: jax.Array, total_steps: int) -> dic
 
 
 def ema_decay(updates: jax.Array, e: Mapping[str, Any]) -> jax.Array:
-    """Official EMA decay of the EMA update that follows `updates` earlier ones (REFERENCE
-    9.3): 0 for the first warmup_updates + 2 updates (the EMA is a copy of the live weights),
-    then the ramp tanh((updates - warmup_updates - 1) / tau_updates) * decay."""
+    """Official EMA decay of the EMA update that follows `updates` earlier ones.
+
+    0 for the first warmup_updates + 2 updates (the EMA is a copy of the live weights), then
+    the ramp tanh((updates - warmup_updates - 1) / tau_updates) * decay
+    (docs/official_behaviour.md §6.3).
+    """
     n = jnp.asarray(updates, jnp.float32) - e["warmup_updates"] - 1
     return jnp.where(n <= 0, 0.0, jnp.tanh(n / e["tau_updates"]) * e["decay"])
 

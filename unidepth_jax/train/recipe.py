@@ -1,4 +1,4 @@
-"""The official V1 training recipe as an experiment-config base (REFERENCE 1.4, 8, 9, 10).
+"""The official V1 training recipe as an experiment-config base (docs/official_behaviour.md §4-§6).
 
 Experiment files start from `official_recipe()` and set their model (and override what they
 change), e.g. `configs/vit_l.py` is the recipe plus the ViT-L architecture.
@@ -39,9 +39,9 @@ def official_recipe() -> ml_collections.ConfigDict:
     c.data.shape.mode = "buckets"
 
     c.total_steps = 300_000
-    # AdamW (REFERENCE 9.2): decoder lr 1e-4, encoder 1e-5, flat for 25 % then cosine to 1e-6.
-    # variant "official": as scripts/train.py really trains (one-step schedule lag, beta1
-    # cycled 0.95 -> 0.85 -> 0.95 after a first step at `b1`, DINOv2 no-decay groups decayed
+    # AdamW (docs/official_behaviour.md §6.2): decoder lr 1e-4, encoder 1e-5, flat for 25 % then
+    # cosine to 1e-6. variant "official": as scripts/train.py really trains (one-step schedule lag,
+    # beta1 cycled 0.95 -> 0.85 -> 0.95 after a first step at `b1`, DINOv2 no-decay groups decayed
     # from step 2); "textbook": constant `b1`, no decay on norms/biases/embeddings
     # (unidepth_jax/train/optim.py, README "Optimiser").
     c.optimizer = dict(
@@ -71,7 +71,8 @@ def official_recipe() -> ml_collections.ConfigDict:
         official=False,
         invariance_stride=0,
     )
-    # EMA every 10 steps, equal to the live weights for the first 7500 updates (REFERENCE 9.3).
+    # EMA every 10 steps, equal to the live weights for the first 7500 updates
+    # (docs/official_behaviour.md §6.3).
     c.ema = dict(every=10, warmup_updates=7500, tau_updates=2000, decay=0.995)
     c.grad_accum_steps = 2
     # The official run uses fp16 autocast; here bf16 matmul operands with float32 params.

@@ -91,7 +91,8 @@ def combine_losses(
     """(weighted total, terms) of the network outputs `out` on `batch`, in float32.
 
     `lc["official"]`: average the official broadcast forms (B x B SILog, camera root per image
-    row, P x P invariance; REFERENCE 8) over the micro-batch instead of the per-sample losses.
+    row, P x P invariance; docs/official_behaviour.md §4) over the micro-batch instead of the
+    per-sample losses.
     `lc["invariance_stride"]`: feature-cell size in pixels for the invariance loss; 0 = the
     encoder's stride (14 ViT, 16 ConvNeXt), 14 = the official hard-coded value.
     """
