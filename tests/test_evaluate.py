@@ -61,12 +61,17 @@ def test_evaluate_cli_on_training_checkpoint(tmp_path, tiny_a):
     for k in ("d1", "arel", "silog", "F1", "chamfer", "ARel_C", "d05"):
         assert k in agg and agg[k] == agg[k], k  # present and not NaN
     assert 0.0 <= agg["d1"] <= 1.0 and agg["arel"] > 0
-    pngs = sorted(out.glob("synthetic_indoor_*.png"))
+    # The constant-camera yardstick: the best one camera for these 3 images, so no better
+    # than any per-image prediction could be, and > 0 (their focal lengths differ).
+    assert 0.0 < agg["ARel_C_const"] < 1.0 and "ARel_C0" in r.stdout
+    pngs = sorted(out.glob("synthetic_indoor_0*.png"))
     assert [p.name for p in pngs] == ["synthetic_indoor_000.png", "synthetic_indoor_001.png"]
     img = cv2.imread(str(pngs[0]))
     assert img.shape[0] >= 240 and img.shape[1] > 4 * img.shape[0]  # RGB | GT | pred | error
+    rows = cv2.imread(str(out / "synthetic_indoor_rows.png"))  # the two panels stacked
+    assert rows.shape == (2 * img.shape[0], img.shape[1], 3)
     # The trainer's held-out evaluation is the same loop: the same numbers as evaluate.py.
     sources = pipeline.make_eval_sources(c.data)
     ev = trainer.evaluate(params, {"synthetic_indoor": sources["synthetic_indoor"]}, cfg, 3, 3)
-    for k in ("d1", "arel", "silog", "ARel_C"):
+    for k in ("d1", "arel", "silog", "ARel_C", "ARel_C_const"):
         assert ev[f"synthetic_indoor/{k}"] == pytest.approx(agg[k], rel=1e-5), k

@@ -468,6 +468,27 @@ def test_camera_metrics():
     np.testing.assert_allclose(np.asarray(out["fov_y_err_deg"]), [0.0, 0.0], atol=1e-4)
 
 
+def test_best_constant_camera_beats_every_other_constant():
+    # Brute force over a grid of constants: none may give a lower mean ARel_C than the
+    # weighted median, also when the images differ in size (image-relative units).
+    rng = np.random.default_rng(0)
+    n = 40
+    hw = np.where(rng.uniform(size=(n, 1)) < 0.5, [[96, 128]], [[240, 320]]).astype(float)
+    f = hw[:, 1] / 2 / np.tan(np.radians(rng.uniform(40, 110, n)) / 2)
+    K = np.tile(np.eye(3), (n, 1, 1))
+    K[:, 0, 0], K[:, 1, 1] = f, f * rng.uniform(0.98, 1.02, n)
+    K[:, 0, 2], K[:, 1, 2] = hw[:, 1] * rng.uniform(0.45, 0.55, n), hw[:, 0] / 2
+    const = M.best_constant_camera(K, hw)
+    best = float(np.mean(M.camera_metrics(K, const)["arel_fx"]))
+    size = hw.max(1)
+    assert np.allclose(const[:, 0, 0] / size, const[0, 0, 0] / size[0])  # one shared camera
+    for c in np.linspace(0.2, 2.0, 400):
+        trial = const.copy()
+        trial[:, 0, 0] = c * size
+        assert float(np.mean(M.camera_metrics(K, trial)["arel_fx"])) >= best - 1e-6
+    assert 0.1 < best < 0.5  # a real spread of focal lengths, not a degenerate set
+
+
 @pytest.mark.parametrize("element", ["eye", "full"])
 def test_diode_boundary_mask(element):
     depth = np.full((64, 64), 5.0, np.float32)

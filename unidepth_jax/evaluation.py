@@ -13,6 +13,7 @@ GT K.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -26,8 +27,11 @@ from unidepth_jax import viz
 from unidepth_jax.data import pipeline
 from unidepth_jax.inference import UniDepthV1
 
-TABLE_KEYS = ("d05", "d1", "arel", "rmse", "rmselog", "log10", "silog", "F1", "chamfer", "ARel_C")
-TABLE_NAMES = {"F1": "F_A", "chamfer": "CD"}
+TABLE_KEYS = (
+    "d05", "d1", "arel", "rmse", "rmselog", "log10", "silog", "F1", "chamfer", "ARel_C",
+    "ARel_C_const",
+)  # fmt: skip
+TABLE_NAMES = {"F1": "F_A", "chamfer": "CD", "ARel_C_const": "ARel_C0"}
 
 
 def evaluate_source(
@@ -47,6 +51,7 @@ def evaluate_source(
     if camera not in ("predicted", "gt"):
         raise ValueError(f"camera must be 'predicted' or 'gt', got {camera!r}")
     rows: list[dict[str, Any]] = []
+    gt_K, gt_hw, panels = [], [], []
     n = len(source) if limit is None else min(limit, len(source))
     bar = tqdm(total=n, desc=f"eval {name}", unit="img", disable=not progress, dynamic_ncols=True)
     for batch in pipeline.eval_batches(source, batch_size=batch_size, limit=n):
@@ -69,21 +74,42 @@ def evaluate_source(
                 k: np.asarray(v)
                 for k, v in M.point_metrics(g, p, m, thresholds=th, max_depth=max_depth).items()
             }
+        gt_K.append(np.asarray(K))
+        gt_hw += [gt.shape[1:3]] * len(gt)
         for i in range(len(gt)):
             row = {"index": int(batch["index"][i]), "path": batch["path"][i]}
             row |= {k: float(v[i]) for k, v in {**dm, **pm, **cm}.items()}
             rows.append(row)
             j = len(rows) - 1
             if out_dir is not None and j < save_images:
-                title = (
-                    f"{name} #{row['index']}  d1 {row['d1']:.3f}  arel {row['arel']:.3f}  "
-                    f"silog {row['silog']:.2f}  camera: {camera}"
+                w = gt.shape[2]
+                fov_gt, fov_pred = (
+                    math.degrees(2 * math.atan(w / (2 * float(k[i, 0, 0]))))
+                    for k in (K, np.asarray(out["intrinsics_pred"]))
                 )
-                img = viz.eval_panel(batch["rgb"][i], gt[i], out["depth"][i], mask[i], title)
+                title = (
+                    f"{name} #{row['index']}  hFoV GT {fov_gt:.1f} deg, predicted "
+                    f"{fov_pred:.1f} deg  d1 {row['d1']:.3f}  arel {row['arel']:.3f}  "
+                    f"silog {row['silog']:.2f}  depth with the {camera} camera"
+                )
+                panels.append(
+                    viz.eval_panel(batch["rgb"][i], gt[i], out["depth"][i], mask[i], title)
+                )
                 out_dir.mkdir(parents=True, exist_ok=True)
-                cv2.imwrite(str(out_dir / f"{name}_{j:03d}.png"), img)
+                cv2.imwrite(str(out_dir / f"{name}_{j:03d}.png"), panels[-1])
         bar.update(len(gt))
     bar.close()
+    if panels:
+        # One picture of the first scenes, a row each (narrower rows padded on the right).
+        width = max(p.shape[1] for p in panels)
+        rows_img = [np.pad(p, ((0, 0), (0, width - p.shape[1]), (0, 0))) for p in panels]
+        cv2.imwrite(str(out_dir / f"{name}_rows.png"), np.concatenate(rows_img, axis=0))
+    if rows:
+        # The yardstick for ARel_C: the best single camera for the whole set, in hindsight.
+        K_all = np.concatenate(gt_K)
+        const = M.best_constant_camera(K_all, gt_hw)
+        for row, v in zip(rows, np.asarray(M.camera_metrics(K_all, const)["ARel_C"])):
+            row["ARel_C_const"] = float(v)
     keys = [k for k in rows[0] if k not in ("index", "path")] if rows else []
     agg = M.aggregate([{k: np.asarray([r[k]]) for k in keys} for r in rows]) if rows else {}
     return {k: float(v) for k, v in agg.items()}, rows

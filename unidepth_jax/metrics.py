@@ -481,6 +481,27 @@ def diode_boundary_mask(
 # --------------------------------------------------------------------------------------------
 
 
+def best_constant_camera(K_gt: ArrayLike, image_hw: ArrayLike) -> np.ndarray:
+    """The constant camera with the lowest mean ARel_C over a set: (N, 3, 3) K, one per image.
+
+    The constant is shared in image-relative units (fx, fy / max(H, W); cx / W; cy / H), so
+    it is also defined for sets of mixed image sizes; per unit the minimiser of the mean
+    |c - g| / g is the median of g weighted by 1 / g. `image_hw` (N, 2) are the GT sizes.
+    """
+    K = np.asarray(K_gt, np.float64)
+    hw = np.asarray(image_hw, np.float64).reshape(-1, 2)
+    h, w = hw[:, 0], hw[:, 1]
+    units = {(0, 0): np.maximum(h, w), (1, 1): np.maximum(h, w), (0, 2): w, (1, 2): h}
+    out = np.tile(np.eye(3), (len(K), 1, 1))
+    for (i, j), size in units.items():
+        g = K[:, i, j] / size
+        order = np.argsort(g)
+        cum = np.cumsum(1.0 / g[order])
+        c = g[order][np.searchsorted(cum, cum[-1] / 2.0)]
+        out[:, i, j] = c * size
+    return out
+
+
 def aggregate(
     per_image: Sequence[Mapping[str, ArrayLike]],
     decimals: int | None = None,

@@ -157,7 +157,7 @@ def evaluate(
         )
         out.update({f"{name}/{k}": v for k, v in agg.items()})
     if sources:
-        for k in ("silog", "d1", "arel", "ARel_C"):
+        for k in ("silog", "d1", "arel", "ARel_C", "ARel_C_const"):
             out[f"mean/{k}"] = float(np.mean([out[f"{n}/{k}"] for n in sources]))
     return out
 
