@@ -6,7 +6,7 @@ Every loss is computed per sample (per image, or per pair of views) as the offic
 intends. The official implementation mixes samples through broadcasting (a B x B matrix for
 SILog, a P x P matrix for the invariance loss, a square root per image row for the camera);
 each function can return those raw official values with `official=True`, for parity checks
-and to document the difference (README, "Official losses").
+and to document the difference (README, "Training", the **Losses** item).
 
 Layouts: depth and masks (B, H, W); rays (B, H, W, 3); features (B, h, w, C); K (B, 3, 3).
 All losses run in float32.

@@ -71,8 +71,8 @@ def official_recipe() -> ml_collections.ConfigDict:
         official=False,
         invariance_stride=0,
     )
-    # EMA every 10 steps, equal to the live weights for the first 7500 updates
-    # (docs/official_behaviour.md §6.3).
+    # EMA every 10 steps, a copy of the live weights for the first warmup_updates + 2 = 7502
+    # updates (docs/official_behaviour.md §6.3).
     c.ema = dict(every=10, warmup_updates=7500, tau_updates=2000, decay=0.995)
     c.grad_accum_steps = 2
     # The official run uses fp16 autocast; here bf16 matmul operands with float32 params.
