@@ -63,7 +63,10 @@ def test_evaluate_cli_on_training_checkpoint(tmp_path, tiny_a):
     assert 0.0 <= agg["d1"] <= 1.0 and agg["arel"] > 0
     # The constant-camera yardstick: the best one camera for these 3 images, so no better
     # than any per-image prediction could be, and > 0 (their focal lengths differ).
-    assert 0.0 < agg["ARel_C_const"] < 1.0 and "ARel_C0" in r.stdout
+    assert 0.0 < agg["ARel_C_const"] < 1.0
+    head = next(line for line in r.stdout.splitlines() if line.startswith("dataset"))
+    col = head.split().index("ARel_C0")  # the column is printed, with this value
+    assert float(table_row.split()[col]) == pytest.approx(agg["ARel_C_const"], abs=1e-4)
     pngs = sorted(out.glob("synthetic_indoor_0*.png"))
     assert [p.name for p in pngs] == ["synthetic_indoor_000.png", "synthetic_indoor_001.png"]
     img = cv2.imread(str(pngs[0]))
