@@ -78,6 +78,9 @@ def test_config_errors_are_clear():
         ModelConfig.from_dict({"encoder": {"embed_dims": 3}})
     with pytest.raises(ValueError, match="output_idx"):
         ModelConfig.from_dict({"encoder": {"depth": 12, "output_idx": (5, 12, 18, 24)}})
+    for idx in ((1, 1, 2, 2), (2, 1, 2, 2)):  # a decoder level with no encoder block
+        with pytest.raises(ValueError, match="must strictly increase"):
+            ModelConfig.from_dict({"encoder": {"depth": 2, "output_idx": idx}})
     with pytest.raises(ValueError, match="unknown official pixel_encoder.name"):
         ModelConfig.from_official({"model": {"pixel_encoder": {"name": "resnet50"}}})
 

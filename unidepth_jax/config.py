@@ -271,10 +271,13 @@ class ModelConfig:
             raise ValueError(f"encoder.kind must be 'vit' or 'convnext', got {e.kind!r}")
         if len(e.output_idx) != 4:
             raise ValueError(f"encoder.output_idx needs 4 entries, got {e.output_idx}")
-        if list(e.output_idx) != sorted(e.output_idx) or e.output_idx[-1] != e.num_blocks:
+        # Each decoder level averages the blocks between consecutive indices: a repeated
+        # index would give it no block at all (an IndexError deep inside the trace).
+        steps = zip((0, *e.output_idx[:-1]), e.output_idx)
+        if any(b <= a for a, b in steps) or e.output_idx[-1] != e.num_blocks:
             raise ValueError(
-                f"encoder.output_idx {e.output_idx} must increase and end at the number of "
-                f"encoder blocks ({e.num_blocks})"
+                f"encoder.output_idx {e.output_idx} must strictly increase and end at "
+                f"the number of encoder blocks ({e.num_blocks})"
             )
         if e.kind == "vit" and e.embed_dim % e.num_heads:
             raise ValueError("encoder.embed_dim must be divisible by encoder.num_heads")
