@@ -449,12 +449,14 @@ def test_nonfinite_streak_stops_between_log_steps(tmp_path, env, tiny_a):
     save_file(sd, init / "model.safetensors")
     wd = tmp_path / "run"
     extra = [f"--config.init={init}", "--config.max_nonfinite_streak=3"]
-    cmd = _train_cmd(wd, steps=60, extra=extra, log_every=100, checkpoint_every=1000)
+    # 16 steps: the step test_kill9_resume_is_bitwise compiles (the init and the streak limit
+    # live on the host), so this run finds it in the shared compile cache.
+    cmd = _train_cmd(wd, steps=16, extra=extra, log_every=100, checkpoint_every=1000)
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
     assert r.returncode != 0
     assert "TrainingError" in r.stderr and "3 consecutive steps" in r.stderr, r.stderr[-3000:]
     done = _complete_checkpoints(wd)
-    # Streak 3 after step 3, read one step late: the checkpoint is at step 4 (never 60).
+    # Streak 3 after step 3, read one step late: the checkpoint is at step 4 (never 16).
     assert done == [4], done
     _, p = ckpt.load_params(wd, ema=False)
     assert np.isnan(np.asarray(p["pixel_decoder"]["level_embeds"])).all()  # nothing "fixed"
