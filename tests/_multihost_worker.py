@@ -23,10 +23,19 @@ TOTAL_STEPS = 12
 
 
 def experiment(args: argparse.Namespace):
-    """The tiny config as these tests run it."""
+    """The tiny config as these tests run it, on a shallower network.
+
+    Every 2-process launch compiles the train step again in each process (JAX writes its
+    persistent cache from process 0 only and the CPU cache key differs per process), so
+    compile time is most of this test; one ViT block and one camera-level block fewer cut
+    it, and the multi-host mechanics under test do not depend on depth.
+    """
     from test_train import tiny_config
 
     c = tiny_config()
+    c.model.encoder.depth = 4
+    c.model.encoder.output_idx = (1, 2, 3, 4)
+    c.model.decoder.depths = (1, 1, 1)
     c.total_steps = TOTAL_STEPS
     c.log_every = 1
     c.eval_every = 0
