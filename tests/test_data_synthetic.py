@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from unidepth_jax.data import geometry
+from unidepth_jax import pixels
 from unidepth_jax.data.synthetic import SyntheticScenes
 
 SIZE = (48, 64)
@@ -56,7 +56,7 @@ def test_indoor_depth_is_valid_and_bounded_by_the_room():
     for i in range(8):
         x = ds[i]
         assert (x["depth"] > 0).all()  # walls everywhere: no sky indoors
-        pts = geometry.backproject(x["depth"], x["K"].astype(np.float64))
+        pts = pixels.backproject(x["depth"], x["K"].astype(np.float64))
         # Rooms are at most 8 x 3.2 x 10 m.
         assert np.linalg.norm(pts, axis=-1).max() < math.sqrt(8**2 + 3.2**2 + 10**2)
         assert x["depth"].min() > 0.05
@@ -83,7 +83,7 @@ def test_outdoor_sky_and_far_surfaces_are_invalid():
 
 def _ground_plane_height(x):
     """Camera height above the plane fitted to the bottom rows (robust, metres)."""
-    pts = geometry.backproject(x["depth"], x["K"].astype(np.float64))[-4:].reshape(-1, 3)
+    pts = pixels.backproject(x["depth"], x["K"].astype(np.float64))[-4:].reshape(-1, 3)
     pts = pts[pts[:, 2] > 0]
     centre = np.median(pts, axis=0)
     _, _, vt = np.linalg.svd(pts - centre)

@@ -153,7 +153,7 @@ def test_letterbox_any_size(h0, w0, net):
         assert idx.shape[0] == n_out and np.allclose(wt.sum(1), 1.0, atol=1e-5)
     K = np.array([[50.0, 0, w0 / 2], [0, 50, h0 / 2], [0, 0, 1]], np.float32)
     # float32 round trip: the pad offset's rounding is magnified by 1 / ratio.
-    back = P.k_to_input(P.k_to_network(K, box), box)
+    back = box.to_input(box.to_network(K))
     np.testing.assert_allclose(back, K, rtol=1e-5, atol=1e-6 * max(h0, w0))
 
 

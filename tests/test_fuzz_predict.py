@@ -21,7 +21,7 @@ from hypothesis import assume, example, given
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from unidepth_jax import cli
+from unidepth_jax import cli, pixels
 from unidepth_jax import predict as P
 from unidepth_jax.inference import UniDepthV1
 
@@ -297,7 +297,9 @@ def test_predict_any_size(model, hw, with_k, layout):
     (pred,) = P.predict_images(model, [img], [K], batch_size=1)
     assert pred.depth.shape == (h, w) and pred.points.shape == (h, w, 3)
     assert np.isfinite(pred.depth).all() and (pred.depth > 0).all()
-    np.testing.assert_array_equal(pred.points, P.backproject(pred.intrinsics, pred.depth))
+    np.testing.assert_array_equal(
+        pred.points, pixels.backproject(pred.depth, pred.intrinsics, np.float32)
+    )
     if K is not None:
         np.testing.assert_array_equal(pred.intrinsics, np.float32(K))
 

@@ -99,7 +99,7 @@ def test_rays_reference_values():
     np.testing.assert_allclose(rays[0, -1, -1], [0.487612, 0.365511, 0.792866], atol=2e-6)
     # Points equal plain pinhole back-projection depth * K^-1 [u+0.5, v+0.5, 1].
     depth = jnp.full((1, 462, 616), 2.5)
-    pts = np.asarray(geometry.backproject(K, depth))[0]
+    pts = np.asarray(geometry.spherical_zbuffer_to_euclidean(angles, depth))[0]
     u, v = np.meshgrid(np.arange(616) + 0.5, np.arange(462) + 0.5)
     np.testing.assert_allclose(pts[..., 0], 2.5 * (u - 308) / 500, atol=1e-5)
     np.testing.assert_allclose(pts[..., 1], 2.5 * (v - 231) / 500, atol=1e-5)

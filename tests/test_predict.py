@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from conftest import fixture_path, rel_err
 
-from unidepth_jax import cli
+from unidepth_jax import cli, pixels
 from unidepth_jax import predict as P
 from unidepth_jax.inference import UniDepthV1
 
@@ -259,16 +259,16 @@ def test_host_resize_and_letterbox_match_the_device():
     np.testing.assert_allclose(ours, np.asarray(dev)[0], atol=1e-5)
     assert np.all(ours[: box.pad_top] == 0) and np.all(ours[56 - box.pad_bottom :] == 0)
     K = np.array([[80.0, 0, 70], [0, 81, 50], [0, 0, 1]], np.float32)
-    np.testing.assert_allclose(P.k_to_input(P.k_to_network(K, box), box), K, rtol=1e-6)
+    np.testing.assert_allclose(box.to_input(box.to_network(K)), K, rtol=1e-6)
     np.testing.assert_allclose(
-        P.k_to_network(K, box), np.asarray(box.to_network(jnp.asarray(K[None])))[0]
+        box.to_network(K), np.asarray(box.to_network(jnp.asarray(K[None])))[0]
     )
 
 
 def test_backproject_pixel_centres():
     d = np.full((3, 4), 2.0, np.float32)
     K = np.array([[2.0, 0, 2], [0, 4, 1.5], [0, 0, 1]])
-    p = P.backproject(K, d)
+    p = pixels.backproject(d, K, np.float32)
     np.testing.assert_allclose(p[0, 0], [2 * (0.5 - 2) / 2, 2 * (0.5 - 1.5) / 4, 2])
     np.testing.assert_allclose(p[2, 3], [2 * (3.5 - 2) / 2, 2 * (2.5 - 1.5) / 4, 2])
 

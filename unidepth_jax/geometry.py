@@ -20,6 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from unidepth_jax import pixels
+
 # ---------------------------------------------------------------------------------------
 # Resampling weight matrices (rows: output index, columns: input index).
 # ---------------------------------------------------------------------------------------
@@ -73,21 +75,13 @@ def torch_bicubic_weights(n_in: int, n_out: int, scale_factor: float) -> np.ndar
 
     Taps outside the input are clamped to the border and the weights are not renormalised.
     """
-    a = -0.75
-
-    def k1(t: float) -> float:
-        return ((a + 2) * t - (a + 3)) * t * t + 1
-
-    def k2(t: float) -> float:
-        return ((a * t - 5 * a) * t + 8 * a) * t - 4 * a
-
     c = 1.0 / scale_factor
     w = np.zeros((n_out, n_in), np.float64)
     for i in range(n_out):
         real = c * (i + 0.5) - 0.5
         f = math.floor(real)
         t = real - f
-        taps = (k2(t + 1), k1(t), k1(1 - t), k2(2 - t))
+        taps = pixels.cubic_kernel(np.array([t + 1, t, 1 - t, 2 - t]), -0.75)
         for off, wt in zip((-1, 0, 1, 2), taps):
             w[i, min(max(f + off, 0), n_in - 1)] += wt
     return w
@@ -207,8 +201,8 @@ def generate_rays(K: jax.Array, hw: tuple[int, int]) -> tuple[jax.Array, jax.Arr
     fx, fy, cx, cy = K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]
     # The official code builds K^-1 entry by entry (1/f, -c/f); do the same for bit-parity.
     ifx, ify = 1.0 / fx, 1.0 / fy
-    u = jnp.arange(w, dtype=jnp.float32) + 0.5
-    v = jnp.arange(h, dtype=jnp.float32) + 0.5
+    u = pixels.pixel_centres(w, jnp, jnp.float32)
+    v = pixels.pixel_centres(h, jnp, jnp.float32)
     rx = u[None, None, :] * ifx[:, None, None] + (-cx * ifx)[:, None, None]
     ry = v[None, :, None] * ify[:, None, None] + (-cy * ify)[:, None, None]
     rx = jnp.broadcast_to(rx, (K.shape[0], h, w))
@@ -225,12 +219,6 @@ def spherical_zbuffer_to_euclidean(angles: jax.Array, depth: jax.Array) -> jax.A
     x = depth * jnp.tan(theta)
     y = depth / jnp.tan(phi) / jnp.cos(theta)
     return jnp.stack([x, y, depth], axis=-1)
-
-
-def backproject(K: jax.Array, depth: jax.Array) -> jax.Array:
-    """Points (B, H, W, 3) from K (B, 3, 3) and depth (B, H, W), via the official angle route."""
-    _, angles = generate_rays(K, depth.shape[1:3])
-    return spherical_zbuffer_to_euclidean(angles, depth)
 
 
 # Largest |u - cx| / fx (and |v - cy| / fy) over an image's pixels: rays up to 89.4 degrees

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from unidepth_jax import geometry
+from unidepth_jax import geometry, pixels
 from unidepth_jax.config import ModelConfig
 from unidepth_jax.models.layers import policy_for
 from unidepth_jax.models.unidepth import UniDepthNet
@@ -55,33 +55,20 @@ class Letterbox:
         top, left = (h - rh) // 2, (w - rw) // 2
         return Letterbox(ratio, (rh, rw), left, w - rw - left, top, h - rh - top)
 
-    def to_network(self, K: jax.Array) -> jax.Array:
-        """Input-pixel K -> network-pixel K'."""
-        s = self.ratio
-        return (
-            K.at[:, 0, 0]
-            .set(K[:, 0, 0] * s)
-            .at[:, 1, 1]
-            .set(K[:, 1, 1] * s)
-            .at[:, 0, 2]
-            .set(K[:, 0, 2] * s + self.pad_left)
-            .at[:, 1, 2]
-            .set(K[:, 1, 2] * s + self.pad_top)
+    def to_network(self, K: Any) -> Any:
+        """Input-pixel K (..., 3, 3) -> network-pixel K' (jnp, or NumPy cast to float32)."""
+        return pixels.letterbox_k(_float32_host(K), self.ratio, self.pad_left, self.pad_top)
+
+    def to_input(self, K: Any) -> Any:
+        """Network-pixel K (..., 3, 3) -> input-pixel K (jnp, or NumPy cast to float32)."""
+        return pixels.letterbox_k(
+            _float32_host(K), self.ratio, self.pad_left, self.pad_top, inverse=True
         )
 
-    def to_input(self, K: jax.Array) -> jax.Array:
-        """Network-pixel K -> input-pixel K."""
-        s = self.ratio
-        return (
-            K.at[:, 0, 0]
-            .set(K[:, 0, 0] / s)
-            .at[:, 1, 1]
-            .set(K[:, 1, 1] / s)
-            .at[:, 0, 2]
-            .set((K[:, 0, 2] - self.pad_left) / s)
-            .at[:, 1, 2]
-            .set((K[:, 1, 2] - self.pad_top) / s)
-        )
+
+def _float32_host(K: Any) -> Any:
+    # Host K (predict.py) may come as float64; the device path is float32 throughout.
+    return K if isinstance(K, jax.Array) else np.array(K, np.float32)
 
 
 def normalize_image(rgb: jax.Array) -> jax.Array:

@@ -26,6 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
+from unidepth_jax import pixels
+
 __all__ = [
     "DEPTH_METRIC_KEYS",
     "POINT_METRIC_KEYS",
@@ -391,8 +393,10 @@ def backproject_depth(depth: ArrayLike, K: ArrayLike) -> jax.Array:
     """Points (B,H,W,3) = depth (B,H,W) · K⁻¹ [u+0.5, v+0.5, 1] (pixel centres; z = depth)."""
     depth = _squeeze_channel(depth)
     _, h, w = depth.shape
-    u = jnp.arange(w, dtype=jnp.float32) + 0.5
-    v = jnp.arange(h, dtype=jnp.float32) + 0.5
+    u = pixels.pixel_centres(w, jnp, jnp.float32)
+    v = pixels.pixel_centres(h, jnp, jnp.float32)
+    # The official metrics' K⁻¹ route, not `pixels.backproject`'s slopes or the model's angle
+    # route (`geometry.spherical_zbuffer_to_euclidean`): each keeps its own float32 rounding.
     uv1 = jnp.stack(jnp.broadcast_arrays(u[None, :], v[:, None], jnp.ones((h, w))), axis=-1)
     rays = jnp.einsum("bij,hwj->bhwi", jnp.linalg.inv(K.astype(jnp.float32)), uv1)
     # As the official Pinhole camera: normalise to z = 1, then scale by the non-negative depth.

@@ -46,7 +46,7 @@ import cv2
 import jax.numpy as jnp
 import numpy as np
 
-from unidepth_jax import geometry
+from unidepth_jax import geometry, pixels
 from unidepth_jax.data.readers import is_truncated_jpeg
 from unidepth_jax.inference import IMAGENET_MEAN, Letterbox, UniDepthV1, build_infer_fn
 from unidepth_jax.viz import colorize_depth
@@ -139,17 +139,10 @@ def to_uint8(rgb: np.ndarray) -> np.ndarray:
 @functools.lru_cache(maxsize=64)
 def _band(n_in: int, n_out: int, antialias: bool) -> tuple[np.ndarray, np.ndarray]:
     # The dense (n_out, n_in) weights are banded; gathering the band keeps a 12 MP photo's
-    # resize at ~10 taps per output instead of a 3000-wide dense matmul.
-    w = geometry.linear_weights(n_in, n_out, antialias)
-    nz = w != 0
-    first = nz.argmax(1)
-    last = n_in - 1 - nz[:, ::-1].argmax(1)
-    taps = int((last - first).max()) + 1
-    idx = first[:, None] + np.arange(taps)[None]
-    inside = idx <= last[:, None]
-    idx = np.minimum(idx, n_in - 1)
-    wt = np.where(inside, np.take_along_axis(w, idx, 1), 0.0).astype(np.float32)
-    return idx, wt
+    # resize at ~10 taps per output instead of a 3000-wide dense matmul. float32 weights: the
+    # host resize runs in float32, as the device's.
+    idx, wt = geometry.band_of(geometry.linear_weights(n_in, n_out, antialias))
+    return idx, wt.astype(np.float32)
 
 
 def resize_linear(x: np.ndarray, size: tuple[int, int], antialias: bool = True) -> np.ndarray:
@@ -183,41 +176,6 @@ def letterbox_image(rgb: np.ndarray, net_hw: tuple[int, int]) -> tuple[np.ndarra
     x = np.clip(resize_linear(rgb, (rh, rw)), 0.0, 1.0)
     out[box.pad_top : box.pad_top + rh, box.pad_left : box.pad_left + rw] = x
     return out, box
-
-
-def k_to_network(K: np.ndarray, box: Letterbox) -> np.ndarray:
-    """Input-pixel K (3, 3) -> network-pixel K, as `Letterbox.to_network` (float32)."""
-    s = np.float32(box.ratio)
-    out = np.array(K, np.float32)
-    out[0, 0] = out[0, 0] * s
-    out[1, 1] = out[1, 1] * s
-    out[0, 2] = out[0, 2] * s + np.float32(box.pad_left)
-    out[1, 2] = out[1, 2] * s + np.float32(box.pad_top)
-    return out
-
-
-def k_to_input(K: np.ndarray, box: Letterbox) -> np.ndarray:
-    """Network-pixel K (3, 3) -> input-pixel K, as `Letterbox.to_input` (float32)."""
-    s = np.float32(box.ratio)
-    out = np.array(K, np.float32)
-    out[0, 0] = out[0, 0] / s
-    out[1, 1] = out[1, 1] / s
-    out[0, 2] = (out[0, 2] - np.float32(box.pad_left)) / s
-    out[1, 2] = (out[1, 2] - np.float32(box.pad_top)) / s
-    return out
-
-
-def backproject(K: np.ndarray, depth: np.ndarray) -> np.ndarray:
-    """(H, W, 3) camera-frame points from z-buffer depth (H, W) and K (3, 3); pixel centres."""
-    h, w = depth.shape
-    fx, fy, cx, cy = (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
-    rx = ((np.arange(w, dtype=np.float64) + 0.5 - cx) / fx).astype(np.float32)
-    ry = ((np.arange(h, dtype=np.float64) + 0.5 - cy) / fy).astype(np.float32)
-    out = np.empty((h, w, 3), np.float32)
-    out[..., 0] = depth * rx[None, :]
-    out[..., 1] = depth * ry[:, None]
-    out[..., 2] = depth
-    return out
 
 
 # ---------------------------------------------------------------------------------------
@@ -301,7 +259,7 @@ class Predictor:
         x = np.stack([p.x for p in padded])
         K = None
         if items[0].K is not None:
-            K = np.stack([p.K if self.exact else k_to_network(p.K, p.box) for p in padded])
+            K = np.stack([p.K if self.exact else p.box.to_network(p.K) for p in padded])
         self.signatures.add((x.shape, str(x.dtype), K is not None))
         res = self.fn(self.model.params, jnp.asarray(x), None if K is None else jnp.asarray(K))
         keys = ("depth", "intrinsics_pred") if not self.exact else tuple(res)
@@ -318,9 +276,11 @@ class Predictor:
         b, (h, w) = item.box, self.net_hw
         d = raw["depth"][b.pad_top : h - b.pad_bottom, b.pad_left : w - b.pad_right]
         depth = resize_linear(d, item.image_hw, antialias=True)
-        K_pred = k_to_input(raw["intrinsics_pred"], b)
+        K_pred = b.to_input(raw["intrinsics_pred"])
         K_used = item.K if given else K_pred
-        return Prediction(depth, backproject(K_used, depth), K_used, K_pred, given)
+        return Prediction(
+            depth, pixels.backproject(depth, K_used, np.float32), K_used, K_pred, given
+        )
 
     def predict(
         self, images: Sequence[np.ndarray], intrinsics: Sequence[np.ndarray | None] | None = None

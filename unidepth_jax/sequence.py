@@ -446,7 +446,7 @@ def estimate_camera(
             K = np.asarray(raw["intrinsics_pred"], np.float64)
             d = raw["depth"]
         else:
-            K = P.k_to_input(raw["intrinsics_pred"], prep.box).astype(np.float64)
+            K = prep.box.to_input(raw["intrinsics_pred"]).astype(np.float64)
             b, (h, w) = prep.box, predictor.net_hw
             d = raw["depth"][b.pad_top : h - b.pad_bottom, b.pad_left : w - b.pad_right]
         rows.append([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])

@@ -21,13 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-
-def _bicubic_kernel(x: np.ndarray, a: float = -0.5) -> np.ndarray:
-    """Keys cubic convolution kernel with parameter `a` (PIL uses -0.5)."""
-    x = np.abs(x)
-    near = ((a + 2.0) * x - (a + 3.0)) * x * x + 1.0
-    far = ((a * x - 5.0 * a) * x + 8.0 * a) * x - 4.0 * a
-    return np.where(x <= 1.0, near, np.where(x < 2.0, far, 0.0))
+from unidepth_jax import pixels
 
 
 def affine_taps(n_out: int, n_in: int, zoom: float, offset: float) -> tuple[np.ndarray, np.ndarray]:
@@ -37,12 +31,12 @@ def affine_taps(n_out: int, n_in: int, zoom: float, offset: float) -> tuple[np.n
     Taps outside [0, n_in) get zero weight and the rest are renormalised; outputs whose whole
     support lies outside the image get all-zero weights.
     """
-    centre = (np.arange(n_out, dtype=np.float64) + 0.5) / zoom + offset
+    centre = pixels.pixel_centres(n_out) / zoom + offset
     stretch = max(1.0, 1.0 / zoom)
     support = 2.0 * stretch
     first = np.floor(centre - support - 0.5).astype(np.int64)
     j = first[:, None] + np.arange(int(np.ceil(2 * support)) + 2)[None, :]
-    w = _bicubic_kernel((j + 0.5 - centre[:, None]) / stretch)
+    w = pixels.cubic_kernel((j + 0.5 - centre[:, None]) / stretch, -0.5)  # PIL's a
     w = np.where((j >= 0) & (j < n_in), w, 0.0)
     total = w.sum(axis=1, keepdims=True)
     ok = np.abs(total) > 1e-6
@@ -94,8 +88,8 @@ def source_positions(
     """
     h, w = out_shape
     if geometry == "half_pixel":
-        ys = (np.arange(h) + 0.5) / zoom + top - 0.5
-        xs = (np.arange(w) + 0.5) / zoom + left - 0.5
+        ys = pixels.pixel_centres(h) / zoom + top - 0.5
+        xs = pixels.pixel_centres(w) / zoom + left - 0.5
     elif geometry == "align_corners":
         if window is None:
             raise ValueError("align_corners depth resampling needs the integer crop window")

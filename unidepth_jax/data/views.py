@@ -1,4 +1,6 @@
-"""Pinhole-camera bookkeeping for the data path (NumPy only).
+"""Camera maths of augmented training views (NumPy): K under crop, zoom and flip, pixel maps
+between two views of a sample. The model's rays and resampling are `geometry.py`; the pixel
+grid and back-projection both share are `pixels.py`.
 
 Conventions (docs/official_behaviour.md §5.4): K in pixels, pixel centres at (j + 0.5, i + 0.5),
 camera axes x right, y down, z forward, depth is z-buffer depth (not range).
@@ -20,6 +22,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+from unidepth_jax import pixels
 
 
 def crop_intrinsics(K: np.ndarray, left: float, top: float) -> np.ndarray:
@@ -56,18 +60,9 @@ def view_intrinsics(
 def pixel_grid(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """(u, v) pixel-centre coordinates, each (H, W) float64: u = j + 0.5, v = i + 0.5."""
     h, w = shape
-    u = np.broadcast_to(np.arange(w, dtype=np.float64) + 0.5, (h, w))
-    v = np.broadcast_to((np.arange(h, dtype=np.float64) + 0.5)[:, None], (h, w))
+    u = np.broadcast_to(pixels.pixel_centres(w), (h, w))
+    v = np.broadcast_to(pixels.pixel_centres(h)[:, None], (h, w))
     return u, v
-
-
-def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(H, W, 3) camera-frame points from z-buffer depth (H, W) and K (3, 3)."""
-    u, v = pixel_grid(depth.shape)
-    z = depth.astype(np.float64)
-    x = (u - K[0, 2]) / K[0, 0] * z
-    y = (v - K[1, 2]) / K[1, 1] * z
-    return np.stack([x, y, z], axis=-1)
 
 
 def project(points: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
