@@ -57,7 +57,7 @@ def setup(tiny_a):
     # accumulation test can compare them tightly; the AdamW recipe is tested separately
     # (test_weight_decay_and_frozen) and end to end by the train.py runs below.
     tx = optax.chain(optax.clip_by_global_norm(1.0), optax.sgd(0.05))
-    step = jax.jit(functools.partial(train_step, cfg=cfg, tx=tx, tc=tc))
+    step = jax.jit(functools.partial(train_step, cfg=cfg, tx=tx, train_config=tc))
     return cfg, params, c, batches, tx, tc, step
 
 
@@ -173,7 +173,9 @@ def test_bf16_train_step_within_band_of_float32(setup):
     (measured: 1.9e-3, 1.8e-3 and 1.4e-2 relative), and really differ from it."""
     cfg, params, c, batches, tx, tc, step32 = setup
     step16 = jax.jit(
-        functools.partial(train_step, cfg=cfg, tx=tx, tc=tc | {"compute_dtype": "bfloat16"})
+        functools.partial(
+            train_step, cfg=cfg, tx=tx, train_config=tc | {"compute_dtype": "bfloat16"}
+        )
     )
     out = {}
     for name, fn in (("float32", step32), ("bfloat16", step16)):
@@ -231,7 +233,9 @@ def test_loss_config_switches(setup):
 def test_gradient_accumulation_matches_full_batch(setup):
     """2 micro-batches of 2 samples == 1 batch of 4 (the losses are per-sample means)."""
     cfg, params, c, batches, tx, tc, full_fn = setup
-    acc = jax.jit(functools.partial(train_step, cfg=cfg, tx=tx, tc=tc | {"grad_accum_steps": 2}))
+    acc = jax.jit(
+        functools.partial(train_step, cfg=cfg, tx=tx, train_config=tc | {"grad_accum_steps": 2})
+    )
     full, mf = full_fn(init_state(params, tx, jax.random.PRNGKey(0)), batches[0])
     two, ma = acc(init_state(params, tx, jax.random.PRNGKey(0)), batches[0])
     assert float(ma["loss"]) == pytest.approx(float(mf["loss"]), rel=1e-5)
@@ -273,7 +277,7 @@ SHARDED_SCRIPT = textwrap.dedent(
         shards = sharding.tree_shardings(state, mesh, min_size=1024)
         state = jax.device_put(state, shards)
         n_sharded = sum(1 for s in jax.tree.leaves(shards) if "fsdp" in str(s.spec))
-        fn = jax.jit(functools.partial(train_step, cfg=cfg, tx=tx, tc=tc),
+        fn = jax.jit(functools.partial(train_step, cfg=cfg, tx=tx, train_config=tc),
                      in_shardings=(shards, sharding.batch_sharding(mesh)),
                      out_shardings=(shards, sharding.replicated(mesh)), donate_argnums=(0,))
         losses = []

@@ -106,23 +106,23 @@ class ModelConfig:
     quirk_points_network_k: bool = False
 
     @staticmethod
-    def from_dict(d: Mapping[str, Any]) -> ModelConfig:
+    def from_dict(fields: Mapping[str, Any]) -> ModelConfig:
         """Build from a (possibly ml_collections) nested mapping with our field names."""
-        d = _to_plain(d)
-        if not isinstance(d, Mapping) or not all(
-            isinstance(d.get(k, {}), Mapping) for k in ("encoder", "decoder")
+        fields = _to_plain(fields)
+        if not isinstance(fields, Mapping) or not all(
+            isinstance(fields.get(k, {}), Mapping) for k in ("encoder", "decoder")
         ):
             raise ValueError(
-                f"a model config is a mapping with mappings encoder, decoder; got {d!r}"
+                f"a model config is a mapping with mappings encoder, decoder; got {fields!r}"
             )
-        enc = dict(d.get("encoder", {}))
-        dec = dict(d.get("decoder", {}))
+        enc = dict(fields.get("encoder", {}))
+        dec = dict(fields.get("decoder", {}))
         for k in ("output_idx", "stage_depths", "dims"):
             if k in enc:
                 enc[k] = _int_tuple(enc[k], f"encoder.{k}")
         if "depths" in dec:
             dec["depths"] = _int_tuple(dec["depths"], "decoder.depths")
-        rest = {k: v for k, v in d.items() if k not in ("encoder", "decoder")}
+        rest = {k: v for k, v in fields.items() if k not in ("encoder", "decoder")}
         if "image_shape" in rest:
             rest["image_shape"] = _int_tuple(rest["image_shape"], "image_shape")
         cfg = ModelConfig(

@@ -102,11 +102,11 @@ def _band(w_key: bytes, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]
     return idx.astype(np.int32), band
 
 
-def band_of(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def band_of(weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(n_out, n_in) weights -> (n_out, K) input indices and weights of each row's non-zero
     run of taps (K = the widest run; narrower rows padded with zero weights)."""
-    w = np.ascontiguousarray(w, np.float64)
-    return _band(w.tobytes(), w.shape)
+    weights = np.ascontiguousarray(weights, np.float64)
+    return _band(weights.tobytes(), weights.shape)
 
 
 def _apply_banded(x: jax.Array, w: np.ndarray, axis: int) -> jax.Array:
@@ -126,7 +126,7 @@ def _apply_dense(x: jax.Array, w: np.ndarray, axis: int) -> jax.Array:
 
 
 def apply_separable(
-    x: jax.Array, wh: np.ndarray, ww: np.ndarray, banded: bool = False
+    x: jax.Array, weights_h: np.ndarray, weights_w: np.ndarray, banded: bool = False
 ) -> jax.Array:
     """Resample the two spatial axes of NHWC `x` with (h_out, H) and (w_out, W) matrices.
 
@@ -136,7 +136,7 @@ def apply_separable(
     """
     dtype = x.dtype if jnp.issubdtype(x.dtype, jnp.floating) else jnp.float32
     x = x.astype(dtype)
-    for axis, w in ((1, wh), (2, ww)):
+    for axis, w in ((1, weights_h), (2, weights_w)):
         if w.shape[0] == w.shape[1] and np.array_equal(w, np.eye(w.shape[0])):
             continue
         if banded and band_of(w)[0].shape[1] < w.shape[1]:

@@ -62,7 +62,7 @@ def letterbox_k(K: Any, ratio: float, pad_left: int, pad_top: int, inverse: bool
 
     `inverse=True` maps back. Scalars are float32 so that NumPy and jnp K (float32) give the
     same float32 numbers. Only the four pinhole entries move, unlike the data pipeline's view K
-    (`data/views.py`), which scales whole rows in float64: a checked K has no skew to tell.
+    (`data/view_geometry.py`), which scales whole rows in float64: a checked K has no skew to tell.
     """
     s, left, top = np.float32(ratio), np.float32(pad_left), np.float32(pad_top)
     if inverse:

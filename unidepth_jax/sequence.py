@@ -212,15 +212,16 @@ def open_sequence(inputs: Sequence[str | Path], recursive: bool = False) -> Fram
     return ImageFrames(files, stem=first.name if first.is_dir() else first.stem)
 
 
-def spread_indices(n: int, k: int | None) -> list[int]:
-    """k frame indices spread evenly over 0..n-1 (all n if k is None or >= n)."""
-    if n <= 0:
+def spread_indices(num_frames: int, count: int | None) -> list[int]:
+    """`count` frame indices spread evenly over 0..num_frames-1 (all if `count` is None or
+    >= num_frames)."""
+    if num_frames <= 0:
         return []
-    if k is None or k >= n:
-        return list(range(n))
-    if k < 1:
-        raise SequenceError(f"--camera-frames must be >= 1, got {k}")
-    return sorted({int(round(x)) for x in np.linspace(0, n - 1, k)})
+    if count is None or count >= num_frames:
+        return list(range(num_frames))
+    if count < 1:
+        raise SequenceError(f"--camera-frames must be >= 1, got {count}")
+    return sorted({int(round(x)) for x in np.linspace(0, num_frames - 1, count)})
 
 
 # ---------------------------------------------------------------------------------------

@@ -23,7 +23,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from unidepth_jax.data import resample, views
+from unidepth_jax.data import resample, view_geometry
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
@@ -298,7 +298,7 @@ def make_views(
         images.append(image)
         depths.append(view_depth)
         valids.append(valid)
-        Ks.append(views.view_intrinsics(K, win.zoom, win.left, win.top, params["flip"], w))
+        Ks.append(view_geometry.view_intrinsics(K, win.zoom, win.left, win.top, params["flip"], w))
     valid = np.stack(valids)
     depth_v = np.stack(depths) * valid
     image = apply_photometric(np.stack(images).astype(np.float32) / 255.0, params, aug)

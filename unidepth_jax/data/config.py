@@ -168,10 +168,10 @@ def default_data_config() -> ml_collections.ConfigDict:
 
 
 def check_number(
-    c: Any, key: str, where: str, low: float, integer: bool, high: float | None = None
+    config: Any, key: str, where: str, low: float, integer: bool, high: float | None = None
 ) -> None:
     """ValueError unless `c[key]` is a finite int (or number) in [low, high]."""
-    v = c[key]
+    v = config[key]
     ok = not isinstance(v, bool) and isinstance(v, int if integer else int | float)
     if not ok or not (low <= v < float("inf")) or (high is not None and v > high):
         kind = "an integer" if integer else "a number"
@@ -188,15 +188,15 @@ def _shape_list(v: Any, where: str) -> None:
         raise ValueError(f"{where} must be a list of (H, W) pairs of positive integers, got {v!r}")
 
 
-def validate_data_config(c: Any, where: str = "config.data") -> None:
+def validate_data_config(config: Any, where: str = "config.data") -> None:
     """Raise ValueError naming the first field of a data config that cannot work."""
     for key, low in dict(
         global_batch_size=1, num_copies=1, num_workers=0, worker_buffer_size=1, read_threads=0,
         prefetch_buffer_size=0, max_bad_skips=0, min_valid_depth_pixels=0, max_rejections=0,
     ).items():  # fmt: skip
-        check_number(c, key, where, low, integer=True)
+        check_number(config, key, where, low, integer=True)
     for group in ("datasets", "eval_datasets"):
-        entries = list(c[group])
+        entries = list(config[group])
         if group == "datasets" and not entries:
             raise ValueError(f"{where}.datasets is empty: add dataset_entry(...) items")
         for i, e in enumerate(entries):
@@ -225,7 +225,7 @@ def validate_data_config(c: Any, where: str = "config.data") -> None:
             if e["kind"] == "synthetic":
                 check_number(e, "num_samples", w, 1, integer=True)
                 _shape_list([e["image_size"]], f"{w}.image_size")
-    s = c["shape"]
+    s = config["shape"]
     if s["mode"] not in ("continuous", "buckets", "fixed"):
         raise ValueError(
             f"{where}.shape.mode must be continuous, buckets or fixed, got {s['mode']!r}"
@@ -241,7 +241,7 @@ def validate_data_config(c: Any, where: str = "config.data") -> None:
     _shape_list(s["fixed_shapes"], f"{where}.shape.fixed_shapes")
     if s["mode"] == "fixed" and not s["fixed_shapes"]:
         raise ValueError(f"{where}.shape.mode 'fixed' needs shape.fixed_shapes, e.g. [(56, 70)]")
-    a = c["augment"]
+    a = config["augment"]
     for key in ("flip_p", "jitter_p", "gamma_p", "blur_p", "grayscale_p", "min_valid_fraction"):
         check_number(a, key, f"{where}.augment", 0.0, integer=False, high=1.0)
     check_number(a, "random_scale", f"{where}.augment", 1.0, integer=False)  # in [1 / s, s]

@@ -33,7 +33,7 @@ p * V .. p * V + V - 1; all images share one (H, W)):
     zoom           (nV,) float32           network pixels per original pixel
     crop_offset    (nV, 2) float32         (left, top) of the window, original pixels:
                                            u_net = (u_orig - left) * zoom, then u -> W - u
-                                           if flipped (views.py)
+                                           if flipped (view_geometry.py)
     orig_K         (nV, 3, 3) float32      K of the original image
     orig_shape     (nV, 2) int32           (h0, w0) of the original image
     sample_index   (nV,) int64             index of the sample in its dataset

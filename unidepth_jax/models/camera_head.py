@@ -9,7 +9,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from unidepth_jax.models.layers import AttentionBlock, LayerNorm, Mlp, Policy, gelu
+from unidepth_jax.models.layers import AttentionBlock, LayerNorm, Policy, PreNormMlp, gelu
 
 
 class CameraHead(nn.Module):
@@ -32,7 +32,7 @@ class CameraHead(nn.Module):
         t = LayerNorm(epsilon=1e-5, name="cls_project_0")(tokens)
         t = gelu(policy.dense(d // 2, name="cls_project_1")(t))
         t = policy.dense(d, name="cls_project_3")(t)
-        s = Mlp(2, policy=policy, name="in_features")(features + pos)
+        s = PreNormMlp(2, policy=policy, name="in_features")(features + pos)
         # The camera tokens are part of their own cross-attention context.
         ctx = jnp.concatenate([s, t], axis=1)
         q_pos = self.param("latents_pos", nn.initializers.normal(1.0), (1, 4, d))
@@ -44,7 +44,7 @@ class CameraHead(nn.Module):
                 t, None, q_pos
             )
         # float32 out: the raw values are exponentiated into focal lengths.
-        return Mlp(2, out_dim=1, policy=policy, f32_out=True, name="out")(t)[..., 0]
+        return PreNormMlp(2, out_dim=1, policy=policy, f32_out=True, name="out")(t)[..., 0]
 
 
 def intrinsics_from_raw(raw: jax.Array, hw: tuple[int, int]) -> jax.Array:

@@ -12,7 +12,7 @@ import flax.linen as nn
 import jax
 
 from unidepth_jax.config import EncoderConfig
-from unidepth_jax.models.layers import FFN, DepthwiseConv, LayerNorm, Policy
+from unidepth_jax.models.layers import DepthwiseConv, LayerNorm, PlainMlp, Policy
 
 _init = nn.initializers.truncated_normal(0.02)
 
@@ -27,7 +27,7 @@ class ConvNeXtBlock(nn.Module):
         c = x.shape[-1]
         y = DepthwiseConv(7, kernel_init=_init, policy=self.policy, name="conv_dw")(x)
         y = LayerNorm(epsilon=1e-6, name="norm")(y)
-        y = FFN(4 * c, kernel_init=_init, policy=self.policy, name="mlp")(y)
+        y = PlainMlp(4 * c, kernel_init=_init, policy=self.policy, name="mlp")(y)
         gamma = self.param("gamma", nn.initializers.constant(1e-6), (c,))
         return x + gamma * y
 

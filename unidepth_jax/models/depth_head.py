@@ -8,7 +8,14 @@ import jax.numpy as jnp
 
 from unidepth_jax import geometry
 from unidepth_jax.config import DecoderConfig
-from unidepth_jax.models.layers import AttentionBlock, ConvUpsample, LayerNorm, Mlp, Policy, gelu
+from unidepth_jax.models.layers import (
+    AttentionBlock,
+    ConvUpsample,
+    LayerNorm,
+    Policy,
+    PreNormMlp,
+    gelu,
+)
 
 
 class SHEmbedding(nn.Module):
@@ -64,7 +71,7 @@ class DepthHead(nn.Module):
         e16, e8, e4 = emb
 
         z = policy.dense(d, name="features_channel_cat")(jnp.concatenate(features, axis=-1))
-        z = Mlp(2, policy=policy, name="to_latents")(z)
+        z = PreNormMlp(2, policy=policy, name="to_latents")(z)
         ctx = jnp.concatenate(features, axis=1)
         block = policy.remat_module(AttentionBlock)
         z = block(1, e, policy=policy, name="aggregate_16")(z, ctx, None, pos + lvl)

@@ -182,8 +182,9 @@ class LayerScale(nn.Module):
         return x * gamma
 
 
-class Mlp(nn.Module):
-    """LayerNorm -> Linear -> GELU -> Linear, no residual (official `MLP`)."""
+class PreNormMlp(nn.Module):
+    """LayerNorm `norm` -> Linear `proj1` -> GELU -> Linear `proj2`, no residual: the heads'
+    MLP (official `MLP`)."""
 
     expansion: float = 4.0
     out_dim: int | None = None
@@ -199,8 +200,9 @@ class Mlp(nn.Module):
         return self.policy.dense(self.out_dim or d, self.f32_out, name="proj2")(x)
 
 
-class FFN(nn.Module):
-    """fc1 -> exact GELU -> fc2 (the encoders' MLPs; official names fc1, fc2)."""
+class PlainMlp(nn.Module):
+    """Linear `fc1` -> exact GELU -> Linear `fc2`, no norm: the ViT and ConvNeXt blocks' `mlp`
+    (their own norm comes before it; official DINOv2 / timm `Mlp`)."""
 
     hidden: int
     kernel_init: Any = dense_init
@@ -208,9 +210,9 @@ class FFN(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        c = x.shape[-1]
+        channels = x.shape[-1]
         dense = functools.partial(self.policy.dense, kernel_init=self.kernel_init)
-        return dense(c, name="fc2")(gelu(dense(self.hidden, name="fc1")(x)))
+        return dense(channels, name="fc2")(gelu(dense(self.hidden, name="fc1")(x)))
 
 
 def _attend_one_head(q: jax.Array, k: jax.Array, v: jax.Array, policy: Policy) -> jax.Array:
@@ -322,7 +324,7 @@ class AttentionBlock(nn.Module):
         o = attend(split(q), split(k), split(v), policy)
         o = o.reshape(*o.shape[:-2], c)
         x = x + LayerScale(name="ls1")(policy.dense(c, name="out")(o))
-        return x + LayerScale(name="ls2")(Mlp(self.expansion, policy=policy, name="mlp")(x))
+        return x + LayerScale(name="ls2")(PreNormMlp(self.expansion, policy=policy, name="mlp")(x))
 
 
 def depthwise_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array, policy: Policy) -> jax.Array:

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 
 from unidepth_jax import geometry
 from unidepth_jax.config import EncoderConfig
-from unidepth_jax.models.layers import FFN, LayerNorm, LayerScale, Policy, softmax_attention
+from unidepth_jax.models.layers import LayerNorm, LayerScale, PlainMlp, Policy, softmax_attention
 
 # DINOv2 pretraining init (timm ViT): trunc-normal 0.02 for linears.
 _init = nn.initializers.truncated_normal(0.02)
@@ -67,7 +67,7 @@ class Block(nn.Module):
         c, policy = x.shape[-1], self.policy
         y = Attention(self.num_heads, policy, name="attn")(LayerNorm(epsilon=1e-6, name="norm1")(x))
         x = x + LayerScale(name="ls1")(y)
-        ffn = FFN(int(c * self.mlp_ratio), kernel_init=_init, policy=policy, name="mlp")
+        ffn = PlainMlp(int(c * self.mlp_ratio), kernel_init=_init, policy=policy, name="mlp")
         y = ffn(LayerNorm(epsilon=1e-6, name="norm2")(x))
         return x + LayerScale(name="ls2")(y)
 

@@ -73,7 +73,7 @@ def build_step(config: Any, mesh: Mesh, total_steps: int | None = None):
     abstract_state = jax.eval_shape(lambda p: init_state(p, tx, rng), abstract_params)
     state_shardings = sharding.tree_shardings(abstract_state, mesh)
     step_fn = jax.jit(
-        functools.partial(train_step, cfg=cfg, tx=tx, tc=step_settings(config)),
+        functools.partial(train_step, cfg=cfg, tx=tx, train_config=step_settings(config)),
         in_shardings=(state_shardings, sharding.batch_sharding(mesh)),
         out_shardings=(state_shardings, sharding.replicated(mesh)),
         donate_argnums=(0,),

@@ -22,6 +22,7 @@ are left out of the clipping norm (as PyTorch, where they have no gradient).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
@@ -32,7 +33,26 @@ import optax
 from flax import traverse_util
 
 VARIANTS = ("official", "textbook")
-GROUPS = ("enc_decay", "enc_no_decay", "dec_decay", "dec_no_decay")
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamGroup:
+    """What a parameter group is: encoder or decoder part, weight-decayed or not."""
+
+    encoder: bool
+    decay: bool
+
+
+# Label (the leaf value of `param_labels`) -> group. Labels are only ever looked up here,
+# never parsed; "frozen" params belong to no group (they get exactly zero updates).
+GROUPS = {
+    "enc_decay": ParamGroup(encoder=True, decay=True),
+    "enc_no_decay": ParamGroup(encoder=True, decay=False),
+    "dec_decay": ParamGroup(encoder=False, decay=True),
+    "dec_no_decay": ParamGroup(encoder=False, decay=False),
+}
+FROZEN = "frozen"
+_LABEL_OF = {group: label for label, group in GROUPS.items()}
 # The official beta1 cycle (hard-coded in scripts/train.py; `cycle_betas` defaults to true).
 B1_CYCLE = (0.95, 0.85, 0.95)
 
@@ -43,17 +63,17 @@ _NO_DECAY_LEAVES = ("bias", "gamma", "scale")
 
 
 def param_group(path: tuple[str, ...], value: Any) -> str:
-    """Group label of one param: (enc|dec)_(decay|no_decay), or "frozen"."""
-    part = "enc" if path[0] == "pixel_encoder" else "dec"
-    if part == "enc" and "patch_embed" in path:
-        return "frozen"  # official: patch embedding under no_grad, requires_grad=False
+    """Group label of one param: a key of `GROUPS`, or `FROZEN`."""
+    encoder = path[0] == "pixel_encoder"
+    if encoder and "patch_embed" in path:
+        return FROZEN  # official: patch embedding under no_grad, requires_grad=False
     name = "/".join(path)
     no_decay = (
         jnp.ndim(value) <= 1
         or path[-1] in _NO_DECAY_LEAVES
         or any(w in name for w in _NO_DECAY_WORDS)
     )
-    return f"{part}_{'no_decay' if no_decay else 'decay'}"
+    return _LABEL_OF[ParamGroup(encoder=encoder, decay=not no_decay)]
 
 
 def param_labels(params: Mapping) -> dict:
@@ -82,12 +102,12 @@ def schedule_array(init: float, base: float, final: float, warm: int, total: int
     return entry
 
 
-def _warmup_steps(o: Mapping[str, Any], total_steps: int) -> int:
-    return int(round(o["warmup_fraction"] * total_steps))
+def _warmup_steps(opt_config: Mapping[str, Any], total_steps: int) -> int:
+    return int(round(opt_config["warmup_fraction"] * total_steps))
 
 
 def lr_schedule(
-    base: float, o: Mapping[str, Any], total_steps: int, warmup_factor: float | None = None
+    base: float, opt_config: Mapping[str, Any], total_steps: int, warmup_factor: float | None = None
 ) -> optax.Schedule:
     """Learning-rate array of one group, indexed by schedule entry.
 
@@ -95,22 +115,25 @@ def lr_schedule(
     1.0 = flat, as the shipped recipe), then cosine to `lr_final` (absolute, all groups).
     paper: flat until `warmup_fraction` (0.3) of the steps, then cosine to base * 0.1.
     """
-    factor = o["warmup_factor"] if warmup_factor is None else warmup_factor
-    warm = _warmup_steps(o, total_steps)
-    if o["schedule"] == "official":
-        return schedule_array(base * factor, base, o["lr_final"], warm, total_steps)
-    if o["schedule"] == "paper":
-        return schedule_array(base, base, base * o["paper_final_factor"], warm, total_steps)
-    if o["schedule"] == "constant":
+    factor = opt_config["warmup_factor"] if warmup_factor is None else warmup_factor
+    warm = _warmup_steps(opt_config, total_steps)
+    if opt_config["schedule"] == "official":
+        return schedule_array(base * factor, base, opt_config["lr_final"], warm, total_steps)
+    if opt_config["schedule"] == "paper":
+        return schedule_array(
+            base, base, base * opt_config["paper_final_factor"], warm, total_steps
+        )
+    if opt_config["schedule"] == "constant":
         return optax.constant_schedule(base)
     raise ValueError(
-        f"unknown optimizer.schedule {o['schedule']!r}: use 'official', 'paper' or 'constant'"
+        f"unknown optimizer.schedule {opt_config['schedule']!r}: "
+        "use 'official', 'paper' or 'constant'"
     )
 
 
-def b1_schedule(o: Mapping[str, Any], total_steps: int) -> optax.Schedule:
+def b1_schedule(opt_config: Mapping[str, Any], total_steps: int) -> optax.Schedule:
     """The official beta1 array: 0.95 -> 0.85 over the warm-up, cosine back to 0.95."""
-    return schedule_array(*B1_CYCLE, _warmup_steps(o, total_steps), total_steps)
+    return schedule_array(*B1_CYCLE, _warmup_steps(opt_config, total_steps), total_steps)
 
 
 class Hyperparams(NamedTuple):
@@ -130,29 +153,35 @@ def _lagged(first: float, array: optax.Schedule) -> Callable[[jax.Array], jax.Ar
     return lambda c: jnp.where(c == 0, first, array(jnp.maximum(c - 1, 0))).astype(jnp.float32)
 
 
-def hyperparams(o: Mapping[str, Any], total_steps: int, dinov2: bool) -> Hyperparams:
+def hyperparams(opt_config: Mapping[str, Any], total_steps: int, dinov2: bool) -> Hyperparams:
     """Per-group lr and weight decay, and beta1, as functions of the update count."""
-    variant = o.get("variant", "official")
+    variant = opt_config.get("variant", "official")
     if variant not in VARIANTS:
         raise ValueError(f"unknown optimizer.variant {variant!r}: use one of {VARIANTS}")
-    wd = float(o["weight_decay"])
+    wd = float(opt_config["weight_decay"])
     if variant == "textbook":
-        enc = lr_schedule(o["lr_encoder"], o, total_steps)
-        dec = lr_schedule(o["lr"], o, total_steps)
-        lr = {"enc_decay": enc, "enc_no_decay": enc, "dec_decay": dec, "dec_no_decay": dec}
-        decay = {g: _const(wd if g.endswith("_decay") and "no_" not in g else 0.0) for g in GROUPS}
-        return Hyperparams(lr, decay, _const(o["b1"]))
+        enc = lr_schedule(opt_config["lr_encoder"], opt_config, total_steps)
+        dec = lr_schedule(opt_config["lr"], opt_config, total_steps)
+        lr = {label: enc if g.encoder else dec for label, g in GROUPS.items()}
+        decay = {label: _const(wd if g.decay else 0.0) for label, g in GROUPS.items()}
+        return Hyperparams(lr, decay, _const(opt_config["b1"]))
     # Encoder groups define their own initial lr (no warm-up factor); decoder groups do not.
-    enc = _lagged(o["lr_encoder"], lr_schedule(o["lr_encoder"], o, total_steps, 1.0))
-    dec = _lagged(o["lr"], lr_schedule(o["lr"], o, total_steps))
-    lr = {"enc_decay": enc, "enc_no_decay": enc, "dec_decay": dec, "dec_no_decay": dec}
-    decay = {
-        "enc_decay": _const(wd),
-        "enc_no_decay": _lagged(0.0, _const(wd)) if dinov2 else _const(0.0),
-        "dec_decay": _const(wd),
-        "dec_no_decay": _const(0.0),
-    }
-    return Hyperparams(lr, decay, _lagged(o["b1"], b1_schedule(o, total_steps)))
+    enc = _lagged(
+        opt_config["lr_encoder"],
+        lr_schedule(opt_config["lr_encoder"], opt_config, total_steps, 1.0),
+    )
+    dec = _lagged(opt_config["lr"], lr_schedule(opt_config["lr"], opt_config, total_steps))
+    lr = {label: enc if g.encoder else dec for label, g in GROUPS.items()}
+
+    def decay_of(g: ParamGroup) -> Callable[[jax.Array], jax.Array]:
+        if g.decay:
+            return _const(wd)
+        # DINOv2's no-decay groups take the global weight decay from update 2 on (the official
+        # scheduler finds no per-group value); ConvNeXt's carry their own 0.
+        return _lagged(0.0, _const(wd)) if g.encoder and dinov2 else _const(0.0)
+
+    decay = {label: decay_of(g) for label, g in GROUPS.items()}
+    return Hyperparams(lr, decay, _lagged(opt_config["b1"], b1_schedule(opt_config, total_steps)))
 
 
 class GroupState(NamedTuple):
@@ -166,7 +195,7 @@ def _zero_frozen(labels: Any) -> optax.GradientTransformation:
 
     def update_fn(updates, state, params=None):
         del params
-        out = jax.tree.map(lambda u, g: jnp.zeros_like(u) if g == "frozen" else u, updates, labels)
+        out = jax.tree.map(lambda u, g: jnp.zeros_like(u) if g == FROZEN else u, updates, labels)
         return out, state
 
     return optax.GradientTransformation(lambda p: optax.EmptyState(), update_fn)
@@ -192,7 +221,7 @@ def scale_by_groups(labels: Any, hp: Hyperparams) -> optax.GradientTransformatio
         wds = {g: f(c) for g, f in hp.weight_decay.items()}
 
         def one(u, p, g):
-            if g == "frozen":
+            if g == FROZEN:
                 return jnp.zeros_like(u)
             return (-lrs[g] * (u + wds[g] * p)).astype(u.dtype)
 
@@ -203,48 +232,52 @@ def scale_by_groups(labels: Any, hp: Hyperparams) -> optax.GradientTransformatio
 
 
 def make_optimizer(
-    o: Mapping[str, Any], params: Mapping, total_steps: int
+    opt_config: Mapping[str, Any], params: Mapping, total_steps: int
 ) -> optax.GradientTransformation:
     """Zero frozen grads -> global-norm clip -> Adam moments (scheduled beta1) -> per-group
     decoupled weight decay and learning rate: AdamW per parameter group as one transform."""
     labels = param_labels(params)
-    hp = hyperparams(o, total_steps, is_dinov2(params))
+    hp = hyperparams(opt_config, total_steps, is_dinov2(params))
     chain = [_zero_frozen(labels)]
-    if o["clip_norm"]:
-        chain.append(optax.clip_by_global_norm(o["clip_norm"]))
+    if opt_config["clip_norm"]:
+        chain.append(optax.clip_by_global_norm(opt_config["clip_norm"]))
     chain += [
-        optax.inject_hyperparams(optax.scale_by_adam)(b1=hp.b1, b2=o["b2"], eps=o["eps"]),
+        optax.inject_hyperparams(optax.scale_by_adam)(
+            b1=hp.b1, b2=opt_config["b2"], eps=opt_config["eps"]
+        ),
         scale_by_groups(labels, hp),
     ]
     return optax.chain(*chain)
 
 
-def current_lrs(o: Mapping[str, Any], count: jax.Array, total_steps: int) -> dict[str, jax.Array]:
+def current_lrs(
+    opt_config: Mapping[str, Any], count: jax.Array, total_steps: int
+) -> dict[str, jax.Array]:
     """{"encoder": lr, "decoder": lr} of update `count` (for logging)."""
-    hp = hyperparams(o, total_steps, dinov2=True)
+    hp = hyperparams(opt_config, total_steps, dinov2=True)
     return {"encoder": hp.lr["enc_decay"](count), "decoder": hp.lr["dec_decay"](count)}
 
 
-def ema_decay(updates: jax.Array, e: Mapping[str, Any]) -> jax.Array:
+def ema_decay(updates: jax.Array, ema_config: Mapping[str, Any]) -> jax.Array:
     """Official EMA decay of the EMA update that follows `updates` earlier ones.
 
     0 for the first warmup_updates + 2 updates (the EMA is a copy of the live weights), then
     the ramp tanh((updates - warmup_updates - 1) / tau_updates) * decay
     (docs/official_behaviour.md §6.3).
     """
-    n = jnp.asarray(updates, jnp.float32) - e["warmup_updates"] - 1
-    return jnp.where(n <= 0, 0.0, jnp.tanh(n / e["tau_updates"]) * e["decay"])
+    n = jnp.asarray(updates, jnp.float32) - ema_config["warmup_updates"] - 1
+    return jnp.where(n <= 0, 0.0, jnp.tanh(n / ema_config["tau_updates"]) * ema_config["decay"])
 
 
 def ema_update(
-    ema: Any, params: Any, step: jax.Array, updates: jax.Array, e: Mapping[str, Any]
+    ema: Any, params: Any, step: jax.Array, updates: jax.Array, ema_config: Mapping[str, Any]
 ) -> tuple[Any, jax.Array]:
     """(new EMA params, new update count) after train step `step` (counted before it).
 
-    As the official loop: every `e["every"]` steps, starting at step 0, with the params after
-    that step's optimiser update; shadow <- decay * shadow + (1 - decay) * params.
+    As the official loop: every `ema_config["every"]` steps, starting at step 0, with the params
+    after that step's optimiser update; shadow <- decay * shadow + (1 - decay) * params.
     """
-    do = (step % e["every"]) == 0
-    decay = ema_decay(updates, e)
+    do = (step % ema_config["every"]) == 0
+    decay = ema_decay(updates, ema_config)
     new = jax.tree.map(lambda s, p: jnp.where(do, decay * s + (1 - decay) * p, s), ema, params)
     return new, updates + do.astype(jnp.int32)

@@ -71,7 +71,7 @@ def loss_fn(
     params: Any,
     batch: Mapping[str, jax.Array],
     cfg: ModelConfig,
-    lc: Mapping[str, Any],
+    loss_config: Mapping[str, Any],
     compute_dtype: Any = jnp.float32,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Weighted sum of the three losses on a batch of 2n images (views of a sample adjacent)."""
@@ -79,24 +79,24 @@ def loss_fn(
         # Mixed precision: bf16 matmul operands, float32 params, activations and losses.
         cfg = dataclasses.replace(cfg, matmul_dtype="bfloat16")
     out = UniDepthNet(cfg).apply({"params": params}, batch["image"])
-    return combine_losses(out, batch, lc, cfg.feature_stride)
+    return combine_losses(out, batch, loss_config, cfg.feature_stride)
 
 
 def combine_losses(
     out: Mapping[str, jax.Array],
     batch: Mapping[str, jax.Array],
-    lc: Mapping[str, Any],
+    loss_config: Mapping[str, Any],
     feature_stride: int,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """(weighted total, terms) of the network outputs `out` on `batch`, in float32.
 
-    `lc["official"]`: average the official broadcast forms (B x B SILog, camera root per image
-    row, P x P invariance; docs/official_behaviour.md §4) over the micro-batch instead of the
-    per-sample losses.
-    `lc["invariance_stride"]`: feature-cell size in pixels for the invariance loss; 0 = the
-    encoder's stride (14 ViT, 16 ConvNeXt), 14 = the official hard-coded value.
+    `loss_config["official"]`: average the official broadcast forms (B x B SILog, camera root
+    per image row, P x P invariance; docs/official_behaviour.md §4) over the micro-batch instead
+    of the per-sample losses.
+    `loss_config["invariance_stride"]`: feature-cell size in pixels for the invariance loss;
+    0 = the encoder's stride (14 ViT, 16 ConvNeXt), 14 = the official hard-coded value.
     """
-    official = bool(lc.get("official", False))
+    official = bool(loss_config.get("official", False))
     f32 = lambda t: t.astype(jnp.float32)  # noqa: E731
     hw = batch["image"].shape[1:3]
     depth = losses.silog_loss(
@@ -104,24 +104,24 @@ def combine_losses(
         batch["depth"],
         batch["depth_mask"],
         batch["si"],
-        integrated=lc["silog_integrated"],
+        integrated=loss_config["silog_integrated"],
         official=official,
     ).mean()
     gt_rays, _ = geometry.generate_rays(batch["K"], hw)
     camera = losses.camera_loss(f32(out["rays"]), gt_rays, official=official).mean()
     terms = {"depth": depth, "camera": camera}
-    total = lc["depth_weight"] * depth + lc["camera_weight"] * camera
-    if lc["invariance_weight"] > 0:
+    total = loss_config["depth_weight"] * depth + loss_config["camera_weight"] * camera
+    if loss_config["invariance_weight"] > 0:
         inv = losses.invariance_loss(
             f32(out["depth_features"]),
             batch["K"],
             batch["depth_mask"],
             batch["flip"],
-            downsample=float(lc.get("invariance_stride", 0) or feature_stride),
+            downsample=float(loss_config.get("invariance_stride", 0) or feature_stride),
             official=official,
         ).mean()
         terms["invariance"] = inv
-        total = total + lc["invariance_weight"] * inv
+        total = total + loss_config["invariance_weight"] * inv
     return total, terms
 
 
@@ -136,24 +136,26 @@ def train_step(
     *,
     cfg: ModelConfig,
     tx: optax.GradientTransformation,
-    tc: Mapping[str, Any],
+    train_config: Mapping[str, Any],
 ) -> tuple[TrainState, dict[str, jax.Array]]:
     """One optimiser step (gradient accumulation over micro-batches, NaN guard, EMA)."""
     batch = {k: batch[k] for k in BATCH_KEYS}
-    lc = tc["loss"]
-    dtype = jnp.bfloat16 if tc["compute_dtype"] == "bfloat16" else jnp.float32
+    loss_config = train_config["loss"]
+    dtype = jnp.bfloat16 if train_config["compute_dtype"] == "bfloat16" else jnp.float32
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
-    n_acc = tc["grad_accum_steps"]
+    n_acc = train_config["grad_accum_steps"]
     if n_acc == 1:
-        (loss, terms), grads = grad_fn(state.params, batch, cfg, lc, dtype)
+        (loss, terms), grads = grad_fn(state.params, batch, cfg, loss_config, dtype)
     else:
 
         def body(carry, micro):
-            (l, t), g = grad_fn(state.params, micro, cfg, lc, dtype)
+            (l, t), g = grad_fn(state.params, micro, cfg, loss_config, dtype)
             acc = jax.tree.map(jnp.add, carry, (l, t, g))
             return acc, None
 
-        zeros = jax.tree.map(jnp.zeros_like, (jnp.zeros(()), _terms_like(lc), state.params))
+        zeros = jax.tree.map(
+            jnp.zeros_like, (jnp.zeros(()), _terms_like(loss_config), state.params)
+        )
         (loss, terms, grads), _ = jax.lax.scan(body, zeros, _split_micro(batch, n_acc))
         loss, terms, grads = jax.tree.map(lambda x: x / n_acc, (loss, terms, grads))
 
@@ -163,7 +165,9 @@ def train_step(
     def apply(s: TrainState) -> TrainState:
         updates, opt_state = tx.update(grads, s.opt_state, s.params)
         params = optax.apply_updates(s.params, updates)
-        ema, ema_updates = optim.ema_update(s.ema_params, params, s.step, s.ema_updates, tc["ema"])
+        ema, ema_updates = optim.ema_update(
+            s.ema_params, params, s.step, s.ema_updates, train_config["ema"]
+        )
         return s.replace(
             params=params,
             opt_state=opt_state,
@@ -186,12 +190,14 @@ def train_step(
         **{f"loss_{k}": v for k, v in terms.items()},
         **{
             f"lr_{k}": v
-            for k, v in optim.current_lrs(tc["optimizer"], state.step, tc["total_steps"]).items()
+            for k, v in optim.current_lrs(
+                train_config["optimizer"], state.step, train_config["total_steps"]
+            ).items()
         },
     }
     return new, metrics
 
 
-def _terms_like(lc: Mapping[str, Any]) -> dict[str, jax.Array]:
-    names = ["depth", "camera"] + (["invariance"] if lc["invariance_weight"] > 0 else [])
+def _terms_like(loss_config: Mapping[str, Any]) -> dict[str, jax.Array]:
+    names = ["depth", "camera"] + (["invariance"] if loss_config["invariance_weight"] > 0 else [])
     return {k: jnp.zeros(()) for k in names}

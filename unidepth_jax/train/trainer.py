@@ -89,27 +89,31 @@ def sync_hosts(name: str, timeout_s: int = 1800) -> None:
     distributed.global_state.client.wait_at_barrier(f"unidepth_jax:{name}", timeout_s * 1000)
 
 
-def init_distributed(d: Any) -> None:
+def init_distributed(dist_config: Any) -> None:
     """`jax.distributed.initialize` from `config.distributed` (no-op unless enabled).
 
     Empty coordinator fields: JAX auto-detects the cluster (Cloud TPU, Slurm, ...).
     """
-    if isinstance(d, bool) or d is None:  # older configs: distributed=True/False
-        d = {"enabled": bool(d)}
-    if not d.get("enabled", False):
+    if (
+        isinstance(dist_config, bool) or dist_config is None
+    ):  # older configs: distributed=True/False
+        dist_config = {"enabled": bool(dist_config)}
+    if not dist_config.get("enabled", False):
         return
     kwargs: dict[str, Any] = {
-        "heartbeat_timeout_seconds": int(d.get("heartbeat_timeout_s", 100) or 100)
+        "heartbeat_timeout_seconds": int(dist_config.get("heartbeat_timeout_s", 100) or 100)
     }
-    if d.get("coordinator_address"):
-        n, pid = int(d.get("num_processes", 0)), int(d.get("process_id", -1))
+    if dist_config.get("coordinator_address"):
+        n, pid = int(dist_config.get("num_processes", 0)), int(dist_config.get("process_id", -1))
         if n < 1 or not 0 <= pid < n:
             raise ValueError(
                 f"distributed.coordinator_address is set but num_processes={n}, "
                 f"process_id={pid}: give --config.distributed.num_processes=N and "
                 "--config.distributed.process_id=0..N-1 on each host"
             )
-        kwargs.update(coordinator_address=d["coordinator_address"], num_processes=n, process_id=pid)
+        kwargs.update(
+            coordinator_address=dist_config["coordinator_address"], num_processes=n, process_id=pid
+        )
     jax.distributed.initialize(**kwargs)
 
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from unidepth_jax import pixels
-from unidepth_jax.data import augment, views
+from unidepth_jax.data import augment, view_geometry
 from unidepth_jax.data.config import default_data_config
 
 H0, W0 = 60, 80
@@ -17,7 +17,7 @@ def _scene(seed: int):
     K = np.array(
         [[f, 0, W0 / 2 + rng.uniform(-4, 4)], [0, f, H0 / 2 + rng.uniform(-3, 3)], [0, 0, 1]]
     )
-    u, v = views.pixel_grid((H0, W0))
+    u, v = view_geometry.pixel_grid((H0, W0))
     plane = 2.0 + 0.02 * u + 0.01 * v
     # A tiny per-pixel offset makes each depth value identify its source pixel.
     depth = (plane + 1e-4 * rng.permutation(H0 * W0).reshape(H0, W0) / (H0 * W0)).astype(np.float32)
@@ -47,14 +47,14 @@ def _unnormalise(image):
 def test_intrinsics_updates_follow_the_pixel_convention():
     K = np.array([[100.0, 0, 40.3], [0, 90.0, 30.7], [0, 0, 1]])
     point = np.array([0.3, -0.2, 2.5])
-    u, v = views.project(point, K)
+    u, v = view_geometry.project(point, K)
     left, top, zoom, width = 7.0, -3.0, 1.7, 96
-    Kv = views.view_intrinsics(K, zoom, left, top, flip=False, width=width)
-    uv, vv = views.project(point, Kv)
+    Kv = view_geometry.view_intrinsics(K, zoom, left, top, flip=False, width=width)
+    uv, vv = view_geometry.project(point, Kv)
     np.testing.assert_allclose([uv, vv], [(u - left) * zoom, (v - top) * zoom])
-    Kf = views.view_intrinsics(K, zoom, left, top, flip=True, width=width)
+    Kf = view_geometry.view_intrinsics(K, zoom, left, top, flip=True, width=width)
     mirrored = point * np.array([-1.0, 1.0, 1.0])
-    uf, vf = views.project(mirrored, Kf)
+    uf, vf = view_geometry.project(mirrored, Kf)
     np.testing.assert_allclose([uf, vf], [width - (u - left) * zoom, (v - top) * zoom])
 
 
@@ -79,7 +79,7 @@ def test_view_pixels_backproject_onto_the_source_points(crop_mode):
             sel = depth > 0
             assert sel.sum() > 50
             uo, vo = np.full(depth.shape, np.nan), np.full(depth.shape, np.nan)
-            uo[sel], vo[sel] = views.project(pts[sel], K)
+            uo[sel], vo[sel] = view_geometry.project(pts[sel], K)
             # The depth value is copied from one of the 4 original pixels around (uo, vo).
             j0 = np.floor(uo[sel] - 0.5).astype(int)
             i0 = np.floor(vo[sel] - 0.5).astype(int)
@@ -135,15 +135,15 @@ def test_view_a_to_b_mapping_sends_matching_pixels_onto_each_other(flip_p):
         fa, fb = bool(views["flip"][0]), bool(views["flip"][1])
         assert fa == fb == (flip_p == 1.0)
         # Exact check against the documented view relation (zoom, crop_offset, flip).
-        u, v = views.pixel_grid(out_shape)
-        ub, vb = views.map_pixels_a_to_b(u, v, Ka, Kb, fa, fb)
+        u, v = view_geometry.pixel_grid(out_shape)
+        ub, vb = view_geometry.map_pixels_a_to_b(u, v, Ka, Kb, fa, fb)
         np.testing.assert_allclose(
             _to_original(u, v, views, 0, out_shape[1]),
             _to_original(ub, vb, views, 1, out_shape[1]),
             atol=1e-3,
         )
         # Data check: view A's depth carried onto B's grid agrees with B's depth.
-        warped, inside = views.warp_a_to_b(views["depth"][0], Ka, Kb, out_shape, fa, fb)
+        warped, inside = view_geometry.warp_a_to_b(views["depth"][0], Ka, Kb, out_shape, fa, fb)
         both = inside & (warped > 0) & (views["depth"][1] > 0)
         assert both.sum() > 100
         err = np.abs(warped[both] - views["depth"][1][both])
@@ -159,14 +159,14 @@ def test_mapping_handles_views_flipped_differently():
     views = augment.make_views(sample, out_shape, np.random.default_rng(5), _aug(flip_p=0.0), 2)
     # Flip view B by hand (image mirrored, cx -> W - cx), as a one-sided flip would do.
     depth_b = views["depth"][1][:, ::-1]
-    Kb = views.flip_intrinsics(views["K"][1].astype(np.float64), out_shape[1])
+    Kb = view_geometry.flip_intrinsics(views["K"][1].astype(np.float64), out_shape[1])
     Ka = views["K"][0].astype(np.float64)
-    warped, inside = views.warp_a_to_b(views["depth"][0], Ka, Kb, out_shape, False, True)
+    warped, inside = view_geometry.warp_a_to_b(views["depth"][0], Ka, Kb, out_shape, False, True)
     both = inside & (warped > 0) & (depth_b > 0)
     assert both.sum() > 100
     assert np.median(np.abs(warped[both] - depth_b[both])) < 0.02
     # Ignoring the flip would mirror the mapping and break the agreement.
-    wrong, inside_w = views.warp_a_to_b(views["depth"][0], Ka, Kb, out_shape, False, False)
+    wrong, inside_w = view_geometry.warp_a_to_b(views["depth"][0], Ka, Kb, out_shape, False, False)
     bad = inside_w & (wrong > 0) & (depth_b > 0)
     assert np.median(np.abs(wrong[bad] - depth_b[bad])) > 0.05
 
@@ -174,7 +174,7 @@ def test_mapping_handles_views_flipped_differently():
 def test_invariance_alignment_matches_the_reference_formula():
     Ka = np.array([[140.0, 0, 300.0], [0, 140.0, 200.0], [0, 0, 1]])
     Kb = np.array([[210.0, 0, 322.0], [0, 210.0, 190.0], [0, 0, 1]])
-    out = views.invariance_alignment(Ka, Kb, (28, 42), downsample=14)
+    out = view_geometry.invariance_alignment(Ka, Kb, (28, 42), downsample=14)
     z = 1.5
     assert out["zoom"] == pytest.approx(z)
     assert out["scaled_shape"] == (42, 63)
@@ -182,5 +182,5 @@ def test_invariance_alignment_matches_the_reference_formula():
     assert out["top"] == int(190 / 14 - (200 / 14 - 0.5) * z - 0.5)
     assert out["left"] + out["right"] + 63 == 42
     assert out["top"] + out["bottom"] + 42 == 28
-    flipped = views.invariance_alignment(Ka, Kb, (28, 42), flip_a=True, downsample=14)
+    flipped = view_geometry.invariance_alignment(Ka, Kb, (28, 42), flip_a=True, downsample=14)
     assert flipped["left"] == int(322 / 14 - (42 - 300 / 14 - 0.5) * z - 0.5)
