@@ -27,9 +27,11 @@ from __future__ import annotations
 
 import colorsys
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
+
+from unidepth_jax import pixels
 
 _STREAM = 0x517E
 _SEQ_STREAM = 0x5E9C
@@ -409,59 +411,87 @@ def _furniture(sc: _Scene, rng, kind: str, x: float, z: float, yaw90: bool, mat:
 def _build_room(
     rng: np.random.Generator, travel: float = 0.0
 ) -> tuple[_Scene, np.ndarray, np.ndarray]:
+    """A furnished room, its camera-to-world rotation and camera position.
+
+    `travel` > 0 plans a walk forward (sequences) that the furniture keeps clear of. The steps
+    draw from `rng` in this order, which fixes every rendered sample.
+    """
     sc = _Scene()
     room = np.array([rng.uniform(3.0, 8.0), rng.uniform(2.4, 3.2), rng.uniform(3.0, 10.0)])
     sc.room = room
+    sc.room_mats = _room_materials(sc, rng)
+    R, cam, end = _room_camera(sc, rng, room, travel)
+    _furnish_room(sc, rng, room, cam, end)
+    sc.light = np.array([rng.uniform(-0.5, 0.5), 1.0, rng.uniform(-0.5, 0.5)])
+    sc.ambient = rng.uniform(0.45, 0.6)
+    return sc, R, cam
+
+
+def _room_materials(sc: _Scene, rng: np.random.Generator) -> tuple[int, ...]:
+    """Floor, ceiling and four wall materials (the order of `_Scene.room_mats`)."""
     hue = rng.uniform()
+    floor = _floor_material(sc, rng)
+    ceiling = sc.material(_PLAIN, _hsv(hue, 0.03, rng.uniform(0.85, 0.97)), period=1.0)
+    walls = [_wall_material(sc, rng, hue) for _ in range(4)]
+    return (floor, ceiling, *walls)
+
+
+def _floor_material(sc: _Scene, rng: np.random.Generator) -> int:
+    """Tiles, planks or a plain (carpet-like) floor."""
     floor_kind = int(rng.integers(3))
     if floor_kind == 0:
-        floor = sc.material(
+        return sc.material(
             _TILES,
             _hsv(rng.uniform(0.05, 0.15), rng.uniform(0.0, 0.25), rng.uniform(0.55, 0.9)),
             _hsv(0.1, 0.05, rng.uniform(0.3, 0.5)),
             period=rng.uniform(0.3, 0.6),
         )
-    elif floor_kind == 1:
-        floor = sc.material(
+    if floor_kind == 1:
+        return sc.material(
             _PLANKS,
             _hsv(rng.uniform(0.05, 0.11), rng.uniform(0.4, 0.7), rng.uniform(0.35, 0.7)),
             period=rng.uniform(0.1, 0.2),
             length=rng.uniform(1.0, 2.0),
         )
-    else:
-        floor = sc.material(
-            _PLAIN,
-            _hsv(rng.uniform(), rng.uniform(0.1, 0.5), rng.uniform(0.3, 0.7)),
-            period=rng.uniform(0.05, 0.2),
-        )
-    ceiling = sc.material(_PLAIN, _hsv(hue, 0.03, rng.uniform(0.85, 0.97)), period=1.0)
-    walls = []
-    for _ in range(4):
-        c1 = _hsv(hue + rng.uniform(-0.05, 0.05), rng.uniform(0.03, 0.3), rng.uniform(0.65, 0.95))
-        openings = []
-        for _ in range(int(rng.integers(0, 3))):
-            ww, wh = rng.uniform(0.8, 1.6), rng.uniform(0.9, 1.4)
-            openings.append(("window", rng.uniform(0.0, 1.0), 0.9, ww, wh))
-        if rng.uniform() < 0.5:
-            openings.append(("door", rng.uniform(0.0, 1.0), 0.0, 0.9, 2.1))
-        if rng.uniform() < 0.5:
-            openings.append(("picture", rng.uniform(0.0, 1.0), 1.3, 0.6, 0.5))
-        stripes = rng.uniform() < 0.35
-        walls.append(
-            sc.material(
-                _WALL,
-                c1,
-                np.asarray(c1) * rng.uniform(0.75, 0.9),
-                period=rng.uniform(0.08, 0.3) if stripes else 0.0,
-                openings=openings,
-                door_colour=_hsv(rng.uniform(0.05, 0.1), 0.5, rng.uniform(0.3, 0.6)),
-                picture_colour=_hsv(rng.uniform(), 0.6, 0.6),
-            )
-        )
-    sc.room_mats = (floor, ceiling, *walls)
+    return sc.material(
+        _PLAIN,
+        _hsv(rng.uniform(), rng.uniform(0.1, 0.5), rng.uniform(0.3, 0.7)),
+        period=rng.uniform(0.05, 0.2),
+    )
 
-    # Camera first, so furniture can keep clear of it: standing within 1.5 m of a wall (or,
-    # sometimes, anywhere), looking across the room rather than at a wall close by.
+
+def _wall_material(sc: _Scene, rng: np.random.Generator, hue: float) -> int:
+    """A plain or striped wall near the room's `hue`, with windows, a door and a picture."""
+    c1 = _hsv(hue + rng.uniform(-0.05, 0.05), rng.uniform(0.03, 0.3), rng.uniform(0.65, 0.95))
+    openings = []
+    for _ in range(int(rng.integers(0, 3))):
+        ww, wh = rng.uniform(0.8, 1.6), rng.uniform(0.9, 1.4)
+        openings.append(("window", rng.uniform(0.0, 1.0), 0.9, ww, wh))
+    if rng.uniform() < 0.5:
+        openings.append(("door", rng.uniform(0.0, 1.0), 0.0, 0.9, 2.1))
+    if rng.uniform() < 0.5:
+        openings.append(("picture", rng.uniform(0.0, 1.0), 1.3, 0.6, 0.5))
+    stripes = rng.uniform() < 0.35
+    return sc.material(
+        _WALL,
+        c1,
+        np.asarray(c1) * rng.uniform(0.75, 0.9),
+        period=rng.uniform(0.08, 0.3) if stripes else 0.0,
+        openings=openings,
+        door_colour=_hsv(rng.uniform(0.05, 0.1), 0.5, rng.uniform(0.3, 0.6)),
+        picture_colour=_hsv(rng.uniform(), 0.6, 0.6),
+    )
+
+
+def _room_camera(
+    sc: _Scene, rng: np.random.Generator, room: np.ndarray, travel: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rotation, start, end of the walk) of the room's camera; records `sc.path`.
+
+    Placed before the furniture, so that the furniture can keep clear of it: standing within
+    1.5 m of a wall (or, sometimes, anywhere), looking across the room rather than at a wall
+    close by.
+    """
     if rng.uniform() < 0.75:
         side = int(rng.integers(4))
         near = rng.uniform(0.4, 1.5)
@@ -481,43 +511,44 @@ def _build_room(
     yaw = math.atan2(to_centre[0], to_centre[1]) + math.radians(rng.uniform(-35, 35))
     pitch, roll = math.radians(rng.uniform(-5.0, 25.0)), math.radians(rng.uniform(-3, 3))
     R = _camera_rotation(yaw, pitch, roll)
-    # A camera path (sequences): walk forward, stopping 0.4 m short of the walls; furniture
-    # keeps clear of the whole walk. travel = 0 leaves the single-image scenes unchanged.
+    # A camera path (sequences): walk forward, stopping 0.4 m short of the walls.
+    # travel = 0 leaves the single-image scenes unchanged.
     ahead = np.array([math.sin(yaw), 0.0, math.cos(yaw)])
     if travel > 0:
         travel = min(travel, _room_reach(cam, ahead, room, 0.4))
     end = cam + travel * ahead
     sc.path = dict(start=cam, direction=ahead, travel=float(travel), yaw=yaw, pitch=pitch)
     sc.path["roll"] = roll
+    return R, cam, end
 
+
+_FURNITURE_KINDS = [
+    "table",
+    "desk",
+    "chair",
+    "chair",
+    "bed",
+    "sofa",
+    "wardrobe",
+    "shelf",
+    "cabinet",
+]
+
+
+def _furnish_room(
+    sc: _Scene, rng: np.random.Generator, room: np.ndarray, cam: np.ndarray, end: np.ndarray
+) -> None:
+    """3-9 pieces of furniture, none overlapping another or the camera's walk cam -> end.
+
+    Each piece gets up to 10 tries at a spot; a piece that finds none is left out.
+    """
     lo, hi = np.minimum(cam, end)[[0, 2]] - 0.45, np.maximum(cam, end)[[0, 2]] + 0.45
     placed = [[lo[0], lo[1], hi[0], hi[1]]]
-    kinds = ["table", "desk", "chair", "chair", "bed", "sofa", "wardrobe", "shelf", "cabinet"]
     for _ in range(int(rng.integers(3, 10))):
-        kind = kinds[int(rng.integers(len(kinds)))]
-        mat = sc.material(
-            _PLAIN,
-            _hsv(rng.uniform(0.03, 0.12), rng.uniform(0.3, 0.7), rng.uniform(0.25, 0.75))
-            if rng.uniform() < 0.6
-            else _hsv(rng.uniform(), rng.uniform(0.2, 0.7), rng.uniform(0.3, 0.9)),
-            period=rng.uniform(0.1, 0.4),
-        )
+        kind = _FURNITURE_KINDS[int(rng.integers(len(_FURNITURE_KINDS)))]
+        mat = _furniture_material(sc, rng)
         for _ in range(10):
-            yaw90 = bool(rng.integers(2))
-            if kind in ("wardrobe", "shelf", "bed", "sofa", "cabinet", "desk"):
-                # Against a wall.
-                side = int(rng.integers(4))
-                along = rng.uniform(0.8, (room[0] if side < 2 else room[2]) - 0.8)
-                off = 0.45 if kind != "bed" else 1.05
-                yaw90 = side >= 2 if kind != "bed" else side < 2
-                x, z = [
-                    (along, off),
-                    (along, room[2] - off),
-                    (off, along),
-                    (room[0] - off, along),
-                ][side]
-            else:
-                x, z = rng.uniform(0.6, room[0] - 0.6), rng.uniform(0.6, room[2] - 0.6)
+            x, z, yaw90 = _furniture_spot(rng, kind, room)
             n_before = len(sc.bmin)
             fp = _furniture(sc, rng, kind, x, z, yaw90, mat)
             clear = all(
@@ -528,9 +559,38 @@ def _build_room(
                 placed.append(fp)
                 break
             del sc.bmin[n_before:], sc.bmax[n_before:], sc.bmat[n_before:]
-    sc.light = np.array([rng.uniform(-0.5, 0.5), 1.0, rng.uniform(-0.5, 0.5)])
-    sc.ambient = rng.uniform(0.45, 0.6)
-    return sc, R, cam
+
+
+def _furniture_material(sc: _Scene, rng: np.random.Generator) -> int:
+    """Mostly wood-coloured, sometimes any colour."""
+    return sc.material(
+        _PLAIN,
+        _hsv(rng.uniform(0.03, 0.12), rng.uniform(0.3, 0.7), rng.uniform(0.25, 0.75))
+        if rng.uniform() < 0.6
+        else _hsv(rng.uniform(), rng.uniform(0.2, 0.7), rng.uniform(0.3, 0.9)),
+        period=rng.uniform(0.1, 0.4),
+    )
+
+
+def _furniture_spot(
+    rng: np.random.Generator, kind: str, room: np.ndarray
+) -> tuple[float, float, bool]:
+    """(x, z, turned by 90 degrees) of one try: large pieces against a wall, the rest free."""
+    yaw90 = bool(rng.integers(2))
+    if kind in ("wardrobe", "shelf", "bed", "sofa", "cabinet", "desk"):
+        side = int(rng.integers(4))
+        along = rng.uniform(0.8, (room[0] if side < 2 else room[2]) - 0.8)
+        off = 0.45 if kind != "bed" else 1.05
+        yaw90 = side >= 2 if kind != "bed" else side < 2
+        x, z = [
+            (along, off),
+            (along, room[2] - off),
+            (off, along),
+            (room[0] - off, along),
+        ][side]
+    else:
+        x, z = rng.uniform(0.6, room[0] - 0.6), rng.uniform(0.6, room[2] - 0.6)
+    return x, z, yaw90
 
 
 # ----------------------------------------------------------------------------------------
@@ -575,12 +635,40 @@ def _vehicle(sc: _Scene, rng, x: float, z: float) -> float:
 def _build_street(
     rng: np.random.Generator, travel: float = 0.0
 ) -> tuple[_Scene, np.ndarray, np.ndarray]:
+    """A street with buildings, street furniture and traffic, its camera rotation and position.
+
+    `travel` > 0 keeps the camera's lane clear of vehicles for a drive (sequences). The steps
+    draw from `rng` in this order, which fixes every rendered sample.
+    """
     sc = _Scene()
     lanes = int(rng.integers(2, 5))
     lane_w = rng.uniform(3.0, 3.6)
     half = lanes * lane_w / 2
     walk = rng.uniform(2.0, 4.0)
-    sc.ground_mat = sc.material(
+    sc.ground_mat = _road_material(sc, rng, half, lane_w, lanes, walk)
+    _add_kerbs(sc, half)
+    _add_building_rows(sc, rng, half, walk)
+    _add_street_furniture(sc, rng, half)
+    cam_x, cam_h = _street_camera_position(rng, half, walk)
+    cam = np.array([cam_x, cam_h, 0.0])
+    sc.tyre = sc.material(_PLAIN, (0.05, 0.05, 0.05), period=0.2)
+    _add_traffic(sc, rng, half, lane_w, lanes, cam_x, travel)
+    _street_light_and_sky(sc, rng)
+    yaw = math.radians(rng.uniform(-20.0, 20.0))
+    pitch, roll = math.radians(rng.uniform(-5.0, 10.0)), math.radians(rng.uniform(-2, 2))
+    R = _camera_rotation(yaw, pitch, roll)
+    # Sequences drive along the street (+Z); the camera's lane is kept clear of vehicles.
+    ahead = np.array([0.0, 0.0, 1.0])
+    sc.path = dict(start=cam, direction=ahead, travel=float(travel), yaw=yaw, pitch=pitch)
+    sc.path["roll"] = roll
+    return sc, R, cam
+
+
+def _road_material(
+    sc: _Scene, rng: np.random.Generator, half: float, lane_w: float, lanes: int, walk: float
+) -> int:
+    """The ground: asphalt with lane markings between sidewalks of width `walk`."""
+    return sc.material(
         _ASPHALT,
         _hsv(0.6, 0.05, rng.uniform(0.18, 0.32)),
         (0.9, 0.9, 0.85),
@@ -592,14 +680,20 @@ def _build_street(
         walk_colour=_hsv(0.1, rng.uniform(0.0, 0.15), rng.uniform(0.45, 0.7)),
         tile=rng.uniform(0.4, 0.6),
     )
-    # Kerbs.
+
+
+def _add_kerbs(sc: _Scene, half: float) -> None:
+    """A 15 cm kerb along each side of the road."""
     kerb = sc.material(_PLAIN, _hsv(0.1, 0.05, 0.6), period=0.5)
     for sgn in (-1, 1):
         xk = sgn * half
         sc.box(
             (min(xk, xk + sgn * 0.15), 0.0, -30.0), (max(xk, xk + sgn * 0.15), 0.15, 300.0), kerb
         )
-    # Building rows.
+
+
+def _add_building_rows(sc: _Scene, rng: np.random.Generator, half: float, walk: float) -> None:
+    """A row of facades behind each sidewalk, with the odd gap for an alley or side street."""
     for sgn in (-1, 1):
         z = -30.0
         while z < 300.0:
@@ -623,7 +717,10 @@ def _build_street(
             )
             sc.box((min(face, back), 0.0, z), (max(face, back), height, z + length), mat)
             z += length
-    # Street furniture on the sidewalks.
+
+
+def _add_street_furniture(sc: _Scene, rng: np.random.Generator, half: float) -> None:
+    """Lamp posts and trees along the sidewalks, the first 120 m."""
     pole = sc.material(_PLAIN, _hsv(0.6, 0.1, rng.uniform(0.2, 0.5)), period=1.0)
     spacing = rng.uniform(15.0, 30.0)
     for sgn in (-1, 1):
@@ -643,16 +740,31 @@ def _build_street(
                 sc.box((x - 0.12, 0.0, z - 0.12), (x + 0.12, th, z + 0.12), trunk)
                 sc.box((x - cr, th, z - cr), (x + cr, th + rng.uniform(2.0, 4.0), z + cr), leaves)
             z += spacing * rng.uniform(0.7, 1.3)
-    # Camera in a driving lane (or, sometimes, on a sidewalk).
+
+
+def _street_camera_position(
+    rng: np.random.Generator, half: float, walk: float
+) -> tuple[float, float]:
+    """(x, height) of the camera: in a driving lane, or sometimes on a sidewalk."""
     if rng.uniform() < 0.85:
         cam_x = rng.uniform(-half + 1.2, half - 1.2)
         cam_h = rng.uniform(1.4, 2.4)
     else:
         cam_x = rng.choice([-1, 1]) * (half + walk * rng.uniform(0.3, 0.7))
         cam_h = rng.uniform(1.5, 1.8)
-    cam = np.array([cam_x, cam_h, 0.0])
-    sc.tyre = sc.material(_PLAIN, (0.05, 0.05, 0.05), period=0.2)
-    # Vehicles: parked along the kerbs and driving in the lanes, never on the camera.
+    return cam_x, cam_h
+
+
+def _add_traffic(
+    sc: _Scene,
+    rng: np.random.Generator,
+    half: float,
+    lane_w: float,
+    lanes: int,
+    cam_x: float,
+    travel: float,
+) -> None:
+    """Vehicles parked along the kerbs and driving in the lanes, never on the camera."""
     for lane_x in [-half + 1.1, half - 1.1] + [-half + lane_w * (i + 0.5) for i in range(lanes)]:
         z = rng.uniform(3.0, 15.0)
         parked = abs(abs(lane_x) - (half - 1.1)) < 1e-9
@@ -664,6 +776,10 @@ def _build_street(
             else:
                 length = 5.0
             z += length + rng.uniform(1.0, 6.0 if parked else 25.0)
+
+
+def _street_light_and_sky(sc: _Scene, rng: np.random.Generator) -> None:
+    """Sun direction, ambient light, fog distance and sky colours."""
     sun_elev = math.radians(rng.uniform(20.0, 65.0))
     sun_az = rng.uniform(0.0, 2 * math.pi)
     sc.light = np.array(
@@ -680,14 +796,6 @@ def _build_street(
         zenith=np.array(_hsv(0.6, rng.uniform(0.3, 0.6), rng.uniform(0.6, 0.9))),
         clouds=rng.uniform(0.0, 0.6),
     )
-    yaw = math.radians(rng.uniform(-20.0, 20.0))
-    pitch, roll = math.radians(rng.uniform(-5.0, 10.0)), math.radians(rng.uniform(-2, 2))
-    R = _camera_rotation(yaw, pitch, roll)
-    # Sequences drive along the street (+Z); the camera's lane is kept clear of vehicles.
-    ahead = np.array([0.0, 0.0, 1.0])
-    sc.path = dict(start=cam, direction=ahead, travel=float(travel), yaw=yaw, pitch=pitch)
-    sc.path["roll"] = roll
-    return sc, R, cam
 
 
 # ----------------------------------------------------------------------------------------
@@ -711,20 +819,43 @@ def _render(
 ) -> tuple[np.ndarray, np.ndarray]:
     """RGB (h, w, 3) float in [0, 1] and z-buffer depth (h, w) of the scene (0 = invalid)."""
     h, w = shape
-    u = np.arange(w) + 0.5
-    v = np.arange(h) + 0.5
-    dcam = np.empty((h, w, 3))
-    dcam[..., 0] = ((u - K[0, 2]) / K[0, 0])[None, :]
-    dcam[..., 1] = ((v - K[1, 2]) / K[1, 1])[:, None]
-    dcam[..., 2] = 1.0
-    d = _rotate(dcam.reshape(-1, 3), R)  # world direction with unit camera-z: hit t = depth
-    n = d.shape[0]
+    d = _world_rays(K, R, shape)
     inv = 1.0 / np.where(np.abs(d) < 1e-12, 1e-12, d)
+    t_best, mat, axis = _hit_room_and_ground(sc, origin, d, inv)
+    box_id = _hit_boxes(sc, K, R, origin, shape, inv, t_best, mat, axis)
+    finite = np.isfinite(t_best) & (mat >= 0)
+    t = np.where(finite, t_best, 0.0)
+    p = origin + t[:, None] * d
+    dist = t * np.linalg.norm(d, axis=1)
+    normal = np.zeros((d.shape[0], 3))
+    normal[np.arange(d.shape[0]), axis] = -np.sign(d[np.arange(d.shape[0]), axis])
+    rgb = _albedo(sc, K, d, p, dist, normal, mat, axis, box_id, finite, noise_seed)
+    rgb = rgb * _lighting(sc, normal, p)[:, None]
+    if sc.sky is not None:
+        rgb = _fog_and_sky(sc, rgb, d, dist, finite, noise_seed)
+    depth = np.where(finite & (t <= max_range), t, 0.0)
+    return np.clip(rgb, 0.0, 1.0).reshape(h, w, 3), depth.reshape(h, w)
+
+
+def _world_rays(K: np.ndarray, R: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(h * w, 3) world ray directions with unit camera z: a hit's ray parameter is its depth."""
+    h, w = shape
+    slope_x, slope_y = pixels.ray_slopes(K, shape)
+    dcam = np.empty((h, w, 3))
+    dcam[..., 0] = slope_x[None, :]
+    dcam[..., 1] = slope_y[:, None]
+    dcam[..., 2] = 1.0
+    return _rotate(dcam.reshape(-1, 3), R)
+
+
+def _hit_room_and_ground(
+    sc: _Scene, origin: np.ndarray, d: np.ndarray, inv: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(ray parameter, material, normal axis) of each ray's hit on the room or ground plane."""
+    n = d.shape[0]
     t_best = np.full(n, np.inf)
     mat = np.full(n, -1, np.int64)
     axis = np.zeros(n, np.int64)
-    box_id = np.full(n, -1, np.int64)
-
     if sc.room is not None:
         t1 = (0.0 - origin) * inv
         t2 = (sc.room - origin) * inv
@@ -746,9 +877,29 @@ def _render(
         t_best = np.where(hit, tg, t_best)
         mat = np.where(hit, sc.ground_mat, mat)
         axis = np.where(hit, 1, axis)
+    return t_best, mat, axis
 
-    # Per box, only the pixels inside the screen rectangle of its projected corners are
-    # tested: small boxes (legs, cars far away) then cost almost nothing.
+
+def _hit_boxes(
+    sc: _Scene,
+    K: np.ndarray,
+    R: np.ndarray,
+    origin: np.ndarray,
+    shape: tuple[int, int],
+    inv: np.ndarray,
+    t_best: np.ndarray,
+    mat: np.ndarray,
+    axis: np.ndarray,
+) -> np.ndarray:
+    """Slab-test every box; nearer hits overwrite `t_best`, `mat`, `axis` in place.
+
+    Returns each ray's box index (-1: none). Per box, only the pixels inside the screen
+    rectangle of its projected corners are tested: small boxes (legs, cars far away) then
+    cost almost nothing.
+    """
+    h, w = shape
+    n = inv.shape[0]
+    box_id = np.full(n, -1, np.int64)
     grid = np.arange(n).reshape(h, w)
     rects = _screen_rects(sc, K, R, origin, shape) if sc.bmin else np.zeros((0, 4), np.int64)
     inv_x, inv_y, inv_z = (np.ascontiguousarray(inv[:, k]) for k in range(3))
@@ -776,13 +927,25 @@ def _render(
         mat[idx] = m
         axis[idx] = hit_axis[hit]
         box_id[idx] = b
+    return box_id
 
-    finite = np.isfinite(t_best) & (mat >= 0)
-    t = np.where(finite, t_best, 0.0)
-    p = origin + t[:, None] * d
-    dist = t * np.linalg.norm(d, axis=1)
-    normal = np.zeros((n, 3))
-    normal[np.arange(n), axis] = -np.sign(d[np.arange(n), axis])
+
+def _albedo(
+    sc: _Scene,
+    K: np.ndarray,
+    d: np.ndarray,
+    p: np.ndarray,
+    dist: np.ndarray,
+    normal: np.ndarray,
+    mat: np.ndarray,
+    axis: np.ndarray,
+    box_id: np.ndarray,
+    finite: np.ndarray,
+    noise_seed: int,
+) -> np.ndarray:
+    """(n, 3) surface colour of every ray's hit (0 where none), textures low-passed by the
+    pixel footprint on the surface."""
+    n = d.shape[0]
     cos_i = np.abs(np.einsum("ij,ij->i", normal, d)) / np.linalg.norm(d, axis=1)
     footprint = dist / K[0, 0] / np.maximum(cos_i, 0.25) + 1e-4
     # Texture coordinates, relative to the box for boxes: s along the face, t up on vertical
@@ -808,6 +971,11 @@ def _render(
             footprint[sel],
             noise_seed,
         )
+    return rgb
+
+
+def _lighting(sc: _Scene, normal: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """(n,) brightness: ambient + Lambert from `sc.light`, plus a ceiling lamp indoors."""
     light = sc.light / np.linalg.norm(sc.light)
     lambert = np.clip(
         normal[:, 0] * light[0] + normal[:, 1] * light[1] + normal[:, 2] * light[2], 0.0, 1.0
@@ -819,19 +987,27 @@ def _render(
         lamp = np.array([sc.room[0] / 2, sc.room[1] - 0.1, sc.room[2] / 2])
         r2 = ((p - lamp) ** 2).sum(axis=1)
         shade = shade * (0.75 + 0.35 / (1.0 + r2 / 9.0))
-    rgb = rgb * shade[:, None]
-    if sc.sky is not None:
-        fog = 1.0 - np.exp(-dist / sc.fog)
-        rgb = rgb * (1 - fog[:, None]) + sc.sky["horizon"][None] * fog[:, None]
-        elev = np.clip(d[:, 1] / np.linalg.norm(d, axis=1), 0.0, 1.0)
-        sky = sc.sky["horizon"][None] * (1 - elev[:, None]) + sc.sky["zenith"][None] * elev[:, None]
-        az = np.arctan2(d[:, 0], d[:, 2])
-        cloud = _value_noise(az * 8.0, elev * 12.0, 1.0, noise_seed + 5)
-        cloud = np.clip((cloud - 0.5) * 3.0, 0.0, 1.0) * sc.sky["clouds"]
-        sky = sky * (1 - cloud[:, None]) + 0.95 * cloud[:, None]
-        rgb = np.where(finite[:, None], rgb, sky)
-    depth = np.where(finite & (t <= max_range), t, 0.0)
-    return np.clip(rgb, 0.0, 1.0).reshape(h, w, 3), depth.reshape(h, w)
+    return shade
+
+
+def _fog_and_sky(
+    sc: _Scene,
+    rgb: np.ndarray,
+    d: np.ndarray,
+    dist: np.ndarray,
+    finite: np.ndarray,
+    noise_seed: int,
+) -> np.ndarray:
+    """Outdoor `rgb` with distance fog, and a cloudy sky gradient where the rays hit nothing."""
+    fog = 1.0 - np.exp(-dist / sc.fog)
+    rgb = rgb * (1 - fog[:, None]) + sc.sky["horizon"][None] * fog[:, None]
+    elev = np.clip(d[:, 1] / np.linalg.norm(d, axis=1), 0.0, 1.0)
+    sky = sc.sky["horizon"][None] * (1 - elev[:, None]) + sc.sky["zenith"][None] * elev[:, None]
+    az = np.arctan2(d[:, 0], d[:, 2])
+    cloud = _value_noise(az * 8.0, elev * 12.0, 1.0, noise_seed + 5)
+    cloud = np.clip((cloud - 0.5) * 3.0, 0.0, 1.0) * sc.sky["clouds"]
+    sky = sky * (1 - cloud[:, None]) + 0.95 * cloud[:, None]
+    return np.where(finite[:, None], rgb, sky)
 
 
 _CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.float64)
@@ -865,6 +1041,20 @@ def _screen_rects(sc: _Scene, K, R, origin, shape: tuple[int, int]) -> np.ndarra
     return rects
 
 
+class _Hits(NamedTuple):
+    """Hit points of one material: world `p` (k, 3), `local` (p relative to the hit box), the
+    face's texture coordinates (s, t), normal `axis`, the shared noise `grain` (k, 1) and the
+    pixel `footprint` on the surface, all metres."""
+
+    p: np.ndarray
+    local: np.ndarray
+    s: np.ndarray
+    t: np.ndarray
+    axis: np.ndarray
+    grain: np.ndarray
+    footprint: np.ndarray
+
+
 def _shade(sc: _Scene, mid: int, p, local, s, t, axis, grain, footprint, seed: int) -> np.ndarray:
     """Albedo (k, 3) of material `mid` at hit points `p` (k, 3) on faces with normal `axis`.
 
@@ -872,104 +1062,154 @@ def _shade(sc: _Scene, mid: int, p, local, s, t, axis, grain, footprint, seed: i
     (k, 1) a shared noise field and `footprint` the pixel size on the surface, all metres.
     """
     m = sc.materials[mid]
+    shader = _SHADERS.get(m["pattern"])
+    if shader is None:  # pragma: no cover - every registered pattern has a shader
+        raise ValueError(f"unknown pattern {m['pattern']}")
+    hits = _Hits(p, local, s, t, axis, grain, footprint)
+    return np.clip(shader(sc, m, mid, hits, seed), 0.0, 1.0)
+
+
+def _shade_plain(sc: _Scene, m: dict, mid: int, hits: _Hits, seed: int) -> np.ndarray:
+    """Base colour with two scales of noise."""
+    c1, period = m["c1"][None], m["period"]
+    s, t, grain, footprint = hits.s, hits.t, hits.grain, hits.footprint
+    return c1 * (
+        1.0 + 0.25 * grain + 0.25 * _fbm(s, t, period, seed + 31 * mid, footprint)[:, None]
+    )
+
+
+def _shade_tiles(sc: _Scene, m: dict, mid: int, hits: _Hits, seed: int) -> np.ndarray:
+    """Square tiles of side `period`, each tinted a little, with grout lines."""
     c1, c2, period = m["c1"][None], m["c2"][None], m["period"]
-    pat = m["pattern"]
-    if pat == _PLAIN:
-        out = c1 * (
-            1.0 + 0.25 * grain + 0.25 * _fbm(s, t, period, seed + 31 * mid, footprint)[:, None]
-        )
-    elif pat == _TILES:
-        grout = np.maximum(
-            _stripe(s, period, 0.012, footprint), _stripe(t, period, 0.012, footprint)
+    s, t, grain, footprint = hits.s, hits.t, hits.grain, hits.footprint
+    grout = np.maximum(_stripe(s, period, 0.012, footprint), _stripe(t, period, 0.012, footprint))[
+        :, None
+    ]
+    tint = (_hash(np.floor(s / period), np.floor(t / period), seed + mid) - 0.5)[:, None]
+    tint = tint * _aa(period, footprint)[:, None]
+    return (c1 * (1 + 0.15 * tint + 0.15 * grain)) * (1 - grout) + c2 * grout
+
+
+def _shade_planks(sc: _Scene, m: dict, mid: int, hits: _Hits, seed: int) -> np.ndarray:
+    """Planks `period` wide and `length` long in staggered rows, with seams and wood streaks."""
+    c1, period = m["c1"][None], m["period"]
+    s, t, footprint = hits.s, hits.t, hits.footprint
+    row = np.floor(s / period)
+    offset = _hash(row, row * 0 + 3, seed + mid) * m["length"]
+    col = np.floor((t + offset) / m["length"])
+    tint = (_hash(row, col, seed + mid) - 0.5)[:, None] * _aa(period, footprint)[:, None]
+    seam = _stripe(s, period, 0.006, footprint)[:, None]
+    streak = _fbm(s * 8.0, t * 0.5, 0.3, seed + 3 * mid, footprint)[:, None]
+    return c1 * (1 + 0.35 * tint + 0.2 * streak) * (1 - 0.5 * seam)
+
+
+def _shade_wall(sc: _Scene, m: dict, mid: int, hits: _Hits, seed: int) -> np.ndarray:
+    """Plain or striped wall with a skirting board and its windows, door and picture."""
+    c1, c2, period = m["c1"][None], m["c2"][None], m["period"]
+    s, t, axis, grain, footprint = hits.s, hits.t, hits.axis, hits.grain, hits.footprint
+    out = c1 * (1.0 + 0.08 * grain)
+    if period > 0:
+        band = _stripe(s, period, period / 2, footprint)[:, None]
+        out = out * (1 - band) + c2 * band
+    # Skirting board.
+    skirt = (t < 0.1)[:, None]
+    out = np.where(skirt, c1 * 0.6, out)
+    along = s
+    span = np.where(axis == 0, sc.room[2], sc.room[0]) if sc.room is not None else 5.0
+    for kind, frac, y0, ww, hh in m["openings"]:
+        x0 = frac * (span - ww)
+        inside = ((along >= x0) & (along <= x0 + ww) & (t >= y0) & (t <= y0 + hh))[:, None]
+        frame = (
+            (along < x0 + 0.06) | (along > x0 + ww - 0.06) | (t < y0 + 0.06) | (t > y0 + hh - 0.06)
         )[:, None]
-        tint = (_hash(np.floor(s / period), np.floor(t / period), seed + mid) - 0.5)[:, None]
-        tint = tint * _aa(period, footprint)[:, None]
-        out = (c1 * (1 + 0.15 * tint + 0.15 * grain)) * (1 - grout) + c2 * grout
-    elif pat == _PLANKS:
-        row = np.floor(s / period)
-        offset = _hash(row, row * 0 + 3, seed + mid) * m["length"]
-        col = np.floor((t + offset) / m["length"])
-        tint = (_hash(row, col, seed + mid) - 0.5)[:, None] * _aa(period, footprint)[:, None]
-        seam = _stripe(s, period, 0.006, footprint)[:, None]
-        streak = _fbm(s * 8.0, t * 0.5, 0.3, seed + 3 * mid, footprint)[:, None]
-        out = c1 * (1 + 0.35 * tint + 0.2 * streak) * (1 - 0.5 * seam)
-    elif pat == _WALL:
-        out = c1 * (1.0 + 0.08 * grain)
-        if period > 0:
-            band = _stripe(s, period, period / 2, footprint)[:, None]
-            out = out * (1 - band) + c2 * band
-        # Skirting board.
-        skirt = (t < 0.1)[:, None]
-        out = np.where(skirt, c1 * 0.6, out)
-        along = s
-        span = np.where(axis == 0, sc.room[2], sc.room[0]) if sc.room is not None else 5.0
-        for kind, frac, y0, ww, hh in m["openings"]:
-            x0 = frac * (span - ww)
-            inside = ((along >= x0) & (along <= x0 + ww) & (t >= y0) & (t <= y0 + hh))[:, None]
-            frame = (
-                (along < x0 + 0.06)
-                | (along > x0 + ww - 0.06)
-                | (t < y0 + 0.06)
-                | (t > y0 + hh - 0.06)
-            )[:, None]
-            if kind == "window":
-                glass = np.array([[0.85, 0.9, 0.98]]) * (1.0 + 0.1 * grain)
-                fill = np.where(frame, np.array([[0.92, 0.92, 0.9]]), glass)
-            elif kind == "door":
-                fill = np.where(frame, np.asarray(m["door_colour"])[None] * 0.7, m["door_colour"])
-            else:
-                fill = np.where(
-                    frame, np.array([[0.2, 0.15, 0.1]]), np.asarray(m["picture_colour"])[None]
-                )
-            out = np.where(inside, fill, out)
-    elif pat == _FACADE:
-        storey, ww, wh, sp = m["storey"], m["win_w"], m["win_h"], period
-        on_side = axis != 1
-        in_row = np.mod(t, storey)
-        win = (
-            on_side
-            & (t > storey * 0.6)
-            & (in_row > 0.9)
-            & (in_row < 0.9 + wh)
-            & (np.mod(s, sp) > (sp - ww) / 2)
-            & (np.mod(s, sp) < (sp + ww) / 2)
-        )
-        shop = on_side & (t > 0.3) & (t < storey * 0.6) & (np.mod(s, 3 * sp) < 2.2 * sp)
-        glass_var = _hash(np.floor(s / sp), np.floor(t / storey), seed + mid)[:, None]
-        glass = c2 * (0.7 + 0.6 * glass_var)
-        vis = _aa(min(ww, wh), footprint)[:, None]
-        coverage = ww * wh / (sp * storey)
-        wall = c1 * (1 + 0.2 * grain)
-        mixed = wall * (1 - coverage) + glass * coverage
-        out = np.where((win | shop)[:, None], glass, wall) * vis + mixed * (1 - vis)
-        out = np.where((axis == 1)[:, None], c1 * 0.5, out)
-    elif pat == _ASPHALT:
-        x = p[:, 0]
-        z = p[:, 2]
-        road = np.abs(x) < m["half"]
-        out = c1 * (1.0 + 0.4 * _fbm(x, z, 0.5, seed + mid, footprint, octaves=4)[:, None])
-        # Dashed lane lines (3 m dash, 6 m gap) and solid edge lines.
-        line = np.zeros_like(x)
-        for i in range(1, m["lanes"]):
-            lx = -m["half"] + i * m["lane_w"]
-            dash = _stripe(z, 9.0, 3.0, footprint)
-            line = np.maximum(line, _stripe(x - lx + 0.06, 1e6, 0.12, footprint) * dash)
-        for edge in (-m["half"] + 0.3, m["half"] - 0.42):
-            line = np.maximum(line, _stripe(x - edge, 1e6, 0.12, footprint))
-        out = out * (1 - line[:, None]) + c2 * line[:, None]
-        tile = m["tile"]
-        joints = np.maximum(_stripe(x, tile, 0.01, footprint), _stripe(z, tile, 0.01, footprint))
-        walk = np.asarray(m["walk_colour"])[None] * (1 + 0.15 * grain) * (1 - 0.4 * joints[:, None])
-        out = np.where(road[:, None], out, walk)
-    elif pat == _CAR:
-        rel = local[:, 1] / m["height"]
-        band = ((rel > 0.62) & (rel < 0.95) & (axis != 1))[:, None]
-        if m["kind"] == 2:
-            band = ((rel > 0.5) & (rel < 0.75) & (axis != 1))[:, None]
-        out = np.where(band, c2, c1 * (1.0 + 0.1 * grain))
-    elif pat == _FOLIAGE:
-        leaves = _fbm(s + p[:, 1], t + p[:, 0], period, seed + mid, footprint, octaves=3)
-        out = c1 * (1.0 + 1.2 * leaves[:, None])
-    else:  # pragma: no cover - every registered pattern is handled above
-        raise ValueError(f"unknown pattern {pat}")
-    return np.clip(out, 0.0, 1.0)
+        if kind == "window":
+            glass = np.array([[0.85, 0.9, 0.98]]) * (1.0 + 0.1 * grain)
+            fill = np.where(frame, np.array([[0.92, 0.92, 0.9]]), glass)
+        elif kind == "door":
+            fill = np.where(frame, np.asarray(m["door_colour"])[None] * 0.7, m["door_colour"])
+        else:
+            fill = np.where(
+                frame, np.array([[0.2, 0.15, 0.1]]), np.asarray(m["picture_colour"])[None]
+            )
+        out = np.where(inside, fill, out)
+    return out
+
+
+def _shade_facade(sc: _Scene, m: dict, mid: int, hits: _Hits, seed: int) -> np.ndarray:
+    """Building front: window grid on the upper storeys, shop windows below, dark roof."""
+    c1, c2, period = m["c1"][None], m["c2"][None], m["period"]
+    s, t, axis, grain, footprint = hits.s, hits.t, hits.axis, hits.grain, hits.footprint
+    storey, ww, wh, sp = m["storey"], m["win_w"], m["win_h"], period
+    on_side = axis != 1
+    in_row = np.mod(t, storey)
+    win = (
+        on_side
+        & (t > storey * 0.6)
+        & (in_row > 0.9)
+        & (in_row < 0.9 + wh)
+        & (np.mod(s, sp) > (sp - ww) / 2)
+        & (np.mod(s, sp) < (sp + ww) / 2)
+    )
+    shop = on_side & (t > 0.3) & (t < storey * 0.6) & (np.mod(s, 3 * sp) < 2.2 * sp)
+    glass_var = _hash(np.floor(s / sp), np.floor(t / storey), seed + mid)[:, None]
+    glass = c2 * (0.7 + 0.6 * glass_var)
+    vis = _aa(min(ww, wh), footprint)[:, None]
+    coverage = ww * wh / (sp * storey)
+    wall = c1 * (1 + 0.2 * grain)
+    mixed = wall * (1 - coverage) + glass * coverage
+    out = np.where((win | shop)[:, None], glass, wall) * vis + mixed * (1 - vis)
+    return np.where((axis == 1)[:, None], c1 * 0.5, out)
+
+
+def _shade_asphalt(sc: _Scene, m: dict, mid: int, hits: _Hits, seed: int) -> np.ndarray:
+    """Road with dashed lane lines and solid edge lines; tiled sidewalks beside it."""
+    c1, c2 = m["c1"][None], m["c2"][None]
+    p, grain, footprint = hits.p, hits.grain, hits.footprint
+    x = p[:, 0]
+    z = p[:, 2]
+    road = np.abs(x) < m["half"]
+    out = c1 * (1.0 + 0.4 * _fbm(x, z, 0.5, seed + mid, footprint, octaves=4)[:, None])
+    # Dashed lane lines (3 m dash, 6 m gap) and solid edge lines.
+    line = np.zeros_like(x)
+    for i in range(1, m["lanes"]):
+        lx = -m["half"] + i * m["lane_w"]
+        dash = _stripe(z, 9.0, 3.0, footprint)
+        line = np.maximum(line, _stripe(x - lx + 0.06, 1e6, 0.12, footprint) * dash)
+    for edge in (-m["half"] + 0.3, m["half"] - 0.42):
+        line = np.maximum(line, _stripe(x - edge, 1e6, 0.12, footprint))
+    out = out * (1 - line[:, None]) + c2 * line[:, None]
+    tile = m["tile"]
+    joints = np.maximum(_stripe(x, tile, 0.01, footprint), _stripe(z, tile, 0.01, footprint))
+    walk = np.asarray(m["walk_colour"])[None] * (1 + 0.15 * grain) * (1 - 0.4 * joints[:, None])
+    return np.where(road[:, None], out, walk)
+
+
+def _shade_car(sc: _Scene, m: dict, mid: int, hits: _Hits, seed: int) -> np.ndarray:
+    """Body colour with a dark window band (lower on trucks)."""
+    c1, c2 = m["c1"][None], m["c2"][None]
+    local, axis, grain = hits.local, hits.axis, hits.grain
+    rel = local[:, 1] / m["height"]
+    band = ((rel > 0.62) & (rel < 0.95) & (axis != 1))[:, None]
+    if m["kind"] == 2:
+        band = ((rel > 0.5) & (rel < 0.75) & (axis != 1))[:, None]
+    return np.where(band, c2, c1 * (1.0 + 0.1 * grain))
+
+
+def _shade_foliage(sc: _Scene, m: dict, mid: int, hits: _Hits, seed: int) -> np.ndarray:
+    """Strong noise, so tree crowns read as leaves rather than boxes."""
+    c1, period = m["c1"][None], m["period"]
+    p, s, t, footprint = hits.p, hits.s, hits.t, hits.footprint
+    leaves = _fbm(s + p[:, 1], t + p[:, 0], period, seed + mid, footprint, octaves=3)
+    return c1 * (1.0 + 1.2 * leaves[:, None])
+
+
+_SHADERS = {
+    _PLAIN: _shade_plain,
+    _TILES: _shade_tiles,
+    _PLANKS: _shade_planks,
+    _WALL: _shade_wall,
+    _FACADE: _shade_facade,
+    _ASPHALT: _shade_asphalt,
+    _CAR: _shade_car,
+    _FOLIAGE: _shade_foliage,
+}
