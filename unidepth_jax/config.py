@@ -1,4 +1,8 @@
-"""Model configuration: frozen dataclasses built from our configs or official JSON.
+"""ModelConfig: the network's architecture as frozen dataclasses (ours or official JSON).
+
+Its namesakes hold other things: `data/config.py` the data pipeline's knobs (`config.data`),
+`train/recipe.py` the official training recipe every experiment starts from, and `configs/*.py`
+the experiment files themselves (whose `model` field becomes a ModelConfig here).
 
 The Flax modules take these (hashable) dataclasses as attributes. Experiment files in
 `configs/` are ml_collections `get_config()` files whose `model` field converts here with

@@ -1,4 +1,7 @@
-"""Camera geometry, resampling and the spherical-harmonics basis.
+"""The model's camera maths (jnp): rays from K, PyTorch-exact resamplers, SH and sine encodings.
+
+Not the data pipeline's view K maths (`data/view_geometry.py`, NumPy); the pixel-grid core
+both use (pixel centres, host back-projection, letterbox K, cubic kernel) is `pixels.py`.
 
 Official behaviour: docs/official_behaviour.md §1.6, §3.
 

@@ -1,4 +1,4 @@
-"""Pixel-grid core shared by host (NumPy) and model (jnp) code; imports no JAX itself.
+"""Pixel-grid core of host (NumPy) and model (jnp) code alike: centres, back-projection, K maps.
 
 Holds what the model (`geometry.py`), the data pipeline (`data/`), prediction (`predict.py`)
 and the metrics (`metrics.py`) used to write each on its own: pixel centres, pinhole

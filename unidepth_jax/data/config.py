@@ -1,4 +1,4 @@
-"""Every knob of the data pipeline, as the `data` field of an experiment config.
+"""The data pipeline's knobs: the `data` field of an experiment config (not `config.py`'s model).
 
 `default_data_config()` is the official recipe (docs/official_behaviour.md §5) on the built-in
 synthetic scenes; experiment files in `configs/` override fields, e.g.::

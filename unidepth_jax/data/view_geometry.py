@@ -1,6 +1,7 @@
-"""Camera maths of augmented training views (NumPy): K under crop, zoom and flip, pixel maps
-between two views of a sample. The model's rays and resampling are `geometry.py`; the pixel
-grid and back-projection both share are `pixels.py`.
+"""Camera maths of the augmented training views (NumPy): K under crop, zoom, flip; view to view.
+
+Not the model's rays and resamplers (`geometry.py`, jnp); the pixel grid and back-projection
+both use are `pixels.py`.
 
 Conventions (docs/official_behaviour.md §5.4): K in pixels, pixel centres at (j + 0.5, i + 0.5),
 camera axes x right, y down, z forward, depth is z-buffer depth (not range).

@@ -1,4 +1,7 @@
-"""The official V1 training recipe as an experiment-config base (docs/official_behaviour.md §4-§6).
+"""The official V1 training recipe: the experiment-config base that `configs/*.py` extend.
+
+Official behaviour: docs/official_behaviour.md §4-§6. The model's architecture is
+`config.py`'s ModelConfig, the data knobs `data/config.py`.
 
 Experiment files start from `official_recipe()` and set their model (and override what they
 change), e.g. `configs/vit_l.py` is the recipe plus the ViT-L architecture.
