@@ -2,9 +2,9 @@
 
 Holds what the model (`geometry.py`), the data pipeline (`data/`), prediction (`predict.py`)
 and the metrics (`metrics.py`) used to write each on its own: pixel centres, pinhole
-back-projection on the host, K under a letterbox, and the cubic convolution kernel. Functions
-take the array namespace `xp` (np or jnp) where both sides call them; the data pipeline stays
-NumPy only.
+back-projection on the host, K under a letterbox, and the cubic convolution kernel.
+`pixel_centres` takes the array namespace `xp` (np or jnp) and `letterbox_k` either kind of
+array, so both sides run the same lines; the data pipeline stays NumPy only.
 
 Conventions (docs/official_behaviour.md §3.5, §5.4): K in pixels, pixel centres at
 (j + 0.5, i + 0.5), camera axes x right, y down, z forward; depth is z-buffer depth.
