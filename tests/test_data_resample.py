@@ -16,8 +16,16 @@ def test_integer_crop_at_zoom_one_is_an_exact_slice():
     np.testing.assert_array_equal(out, img[5:25, 7:37])
 
 
+def _affine_weights(n_out: int, n_in: int, zoom: float, offset: float) -> np.ndarray:
+    """The taps of `resample.affine_taps` as a dense (n_out, n_in) matrix."""
+    index, weight = resample.affine_taps(n_out, n_in, zoom, offset)
+    dense = np.zeros((n_out, n_in))
+    np.add.at(dense, (np.repeat(np.arange(n_out), index.shape[1]), index.ravel()), weight.ravel())
+    return dense
+
+
 def test_weights_are_normalised_and_vanish_outside_the_image():
-    w = resample.affine_weights(30, 20, zoom=1.3, offset=-8.0)
+    w = _affine_weights(30, 20, zoom=1.3, offset=-8.0)
     sums = w.sum(axis=1)
     centres = (np.arange(30) + 0.5) / 1.3 - 8.0
     inside = (centres > 0) & (centres < 20)

@@ -44,14 +44,6 @@ def affine_taps(n_out: int, n_in: int, zoom: float, offset: float) -> tuple[np.n
     return np.clip(j, 0, n_in - 1), w
 
 
-def affine_weights(n_out: int, n_in: int, zoom: float, offset: float) -> np.ndarray:
-    """The taps of `affine_taps` as a dense (n_out, n_in) matrix."""
-    index, weight = affine_taps(n_out, n_in, zoom, offset)
-    dense = np.zeros((n_out, n_in))
-    np.add.at(dense, (np.repeat(np.arange(n_out), index.shape[1]), index.ravel()), weight.ravel())
-    return dense
-
-
 def resample_image(
     image: np.ndarray, out_shape: tuple[int, int], zoom: float, left: float, top: float
 ) -> np.ndarray:
