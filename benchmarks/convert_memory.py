@@ -74,7 +74,7 @@ def main() -> None:
     args = p.parse_args()
 
     sys.path.insert(0, str(ROOT))
-    from unidepth_jax import checkpoints
+    from unidepth_jax import formats
 
     m = json.loads((MANIFESTS / f"{args.manifest}.json").read_text())
     work = Path(args.workdir or tempfile.mkdtemp(prefix="convert_bench_"))
@@ -92,7 +92,7 @@ def main() -> None:
         (src / "config.json").write_text(json.dumps(m["config"]))
     tensors = {e["key"]: RandomTensor(i, tuple(e["shape"])) for i, e in enumerate(m["state_dict"])}
     t0 = time.perf_counter()
-    checkpoints.write_safetensors(weights_file, tensors)
+    formats.write_safetensors(weights_file, tensors)
     weights = weights_file.stat().st_size
     n = sum(int(np.prod(t.shape)) for t in tensors.values())
     print(
@@ -129,8 +129,8 @@ def main() -> None:
 
     t0 = time.perf_counter()
     a, b = (
-        checkpoints.read_safetensors(weights_file),
-        checkpoints.read_safetensors(back),
+        formats.read_safetensors(weights_file),
+        formats.read_safetensors(back),
     )
     prefix = "pixel_encoder." if dino else ""  # the export adds the fresh decoder
     added = {"pixel_encoder.register_tokens"} if dino else set()  # zeros, as officially

@@ -27,10 +27,10 @@ def run_one(config: str, runs: int, hw: tuple[int, int], batch: int, matmul: str
     import jax
     import jax.numpy as jnp
     import numpy as np
+    from _common import random_params
 
     from unidepth_jax.config import ModelConfig, load_experiment
     from unidepth_jax.inference import build_infer_fn
-    from unidepth_jax.models.unidepth import random_params
 
     model = load_experiment(ROOT / "configs" / f"{config}.py").model
     cfg = ModelConfig.from_dict(dict(model) | {"matmul_dtype": matmul})

@@ -63,14 +63,14 @@ def _replay(fixture_dir: str, variant: str) -> dict[str, float]:
     import optax
     from safetensors.numpy import load_file
 
-    from unidepth_jax import checkpoints, convert
+    from unidepth_jax import checkpoints, keymap
     from unidepth_jax.train import optim
 
     d = Path(fixture_dir)
     meta = json.loads((d / "optim_official.json").read_text())
     ref = load_file(d / "optim_official.safetensors")
     cfg, params, _ = checkpoints.load_official(d)
-    grads, _ = convert.state_dict_to_params(load_file(d / "grads_b2_56x70.safetensors"), cfg)
+    grads, _ = keymap.state_dict_to_params(load_file(d / "grads_b2_56x70.safetensors"), cfg)
     o, total = recipe(meta, variant)
     tx = optim.make_optimizer(o, params, total)
 
@@ -86,7 +86,7 @@ def _replay(fixture_dir: str, variant: str) -> dict[str, float]:
         if t not in meta["saved_steps"]:
             continue
         delta = jax.tree.map(lambda a, b: np.asarray(a) - np.asarray(b), p, params)
-        ours = convert.params_to_state_dict(delta)
+        ours = keymap.params_to_state_dict(delta)
         prefix = f"delta{t}/"
         for key, r in ref.items():
             if not key.startswith(prefix):

@@ -4,7 +4,7 @@
     python benchmarks/predict_cpu.py --config vit_s --images 12 --batch 2 --exact
 
 Weights are random (throughput does not depend on them); params come from
-`convert.param_shapes` as in `benchmarks/infer_cpu.py`. The folder is predicted twice in one
+`keymap.param_shapes` as in `benchmarks/infer_cpu.py`. The folder is predicted twice in one
 process: the cold run includes the compile(s), the warm run shows steady-state throughput.
 Both runs write every output (PNG, NPY, colourised PNG, PLY, JSON), as the CLI does.
 `--exact` adds a run of `infer` at each image's own size (one compile per distinct size).
@@ -29,9 +29,10 @@ SIZES = [(480, 640), (720, 1280), (640, 480), (768, 1024), (375, 1242), (600, 60
 
 def make_model(config: str):
     """A `UniDepthV1` for `configs/<config>.py` with random weights."""
+    from _common import random_params
+
     from unidepth_jax.config import ModelConfig, load_experiment
     from unidepth_jax.inference import UniDepthV1
-    from unidepth_jax.models.unidepth import random_params
 
     cfg = ModelConfig.from_dict(load_experiment(ROOT / "configs" / f"{config}.py").model)
     return UniDepthV1(cfg, random_params(cfg))

@@ -33,9 +33,10 @@ os.environ["XLA_FLAGS"] = (
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from _common import random_params  # noqa: E402
 
 from unidepth_jax.config import ModelConfig, load_experiment  # noqa: E402
-from unidepth_jax.models.unidepth import UniDepthNet, random_params  # noqa: E402
+from unidepth_jax.models.unidepth import UniDepthNet  # noqa: E402
 
 _FORWARD = re.compile(r"^.*?UniDepthNet/")
 _INDEX = re.compile(r"_\d+(?=/|$)")

@@ -50,9 +50,9 @@ def main() -> None:
         os.environ.setdefault("JAX_PLATFORMS", "cpu")
     import jax
     import numpy as np
+    from _common import random_params
 
     from unidepth_jax.config import load_experiment
-    from unidepth_jax.models.unidepth import random_params
     from unidepth_jax.train import memory, sharding
     from unidepth_jax.train.step import init_state
 

@@ -52,7 +52,8 @@ def _parse(arg: str | None) -> dict[str, str]:
 
 def model_of(init: str) -> dict:
     """The model config stored with a checkpoint (converted, official folder or workdir)."""
-    from unidepth_jax import checkpoints, convert
+    from unidepth_jax import checkpoints
+    from unidepth_jax.config import load_config
 
     path = Path(init)
     kind = checkpoints.checkpoint_kind(path) if path.is_dir() else "file"
@@ -61,7 +62,7 @@ def model_of(init: str) -> dict:
     if kind == "workdir":
         return dict(json.loads((path / "config.json").read_text())["model"])
     if kind == "official":
-        return convert.load_config(path / "config.json").to_dict()
+        return load_config(path / "config.json").to_dict()
     raise ValueError(
         f"configs/finetune.py: init={init} is not a checkpoint folder whose architecture can be "
         "read (converted, official or training workdir); for a single weights file give "

@@ -89,26 +89,26 @@ def test_param_shapes_kept_beside_the_cache(tmp_path):
     the shapes from the cache folder; an unreadable file is traced and rewritten."""
     import jax
 
-    from unidepth_jax import checkpoints, convert
+    from unidepth_jax import checkpoints, keymap
 
     cfg, params = checkpoints.load(fixture_path("tiny_a"))
-    want = {k: tuple(v.shape) for k, v in convert.traverse_util.flatten_dict(params).items()}
+    want = {k: tuple(v.shape) for k, v in keymap.traverse_util.flatten_dict(params).items()}
     before = jax.config.jax_compilation_cache_dir
     try:
         jax.config.update("jax_compilation_cache_dir", str(tmp_path))
-        convert._param_shapes.cache_clear()
-        assert convert.param_shapes(cfg) == want
+        keymap._param_shapes.cache_clear()
+        assert keymap.param_shapes(cfg) == want
         (path,) = (tmp_path / "param_shapes").glob("*.json")
-        assert path == convert._shapes_file(cfg)
+        assert path == keymap._shapes_file(cfg)
         path.write_text(json.dumps([[["only"], [1]]]))  # what is on disk is what is read
-        convert._param_shapes.cache_clear()
-        assert convert.param_shapes(cfg) == {("only",): (1,)}
+        keymap._param_shapes.cache_clear()
+        assert keymap.param_shapes(cfg) == {("only",): (1,)}
         path.write_text("{not json")
-        convert._param_shapes.cache_clear()
-        assert convert.param_shapes(cfg) == want
+        keymap._param_shapes.cache_clear()
+        assert keymap.param_shapes(cfg) == want
         assert json.loads(path.read_text())[0][0] == list(next(iter(want)))
         jax.config.update("jax_compilation_cache_dir", None)  # cache off: nothing on disk
-        assert convert._shapes_file(cfg) is None
+        assert keymap._shapes_file(cfg) is None
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
-        convert._param_shapes.cache_clear()
+        keymap._param_shapes.cache_clear()

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from conftest import fixture_path
 
-from unidepth_jax import convert
+from unidepth_jax import keymap
 from unidepth_jax.config import ModelConfig, load_experiment
 
 CONFIGS = Path(__file__).parent.parent / "configs"
@@ -32,13 +32,13 @@ def test_parameter_count_and_keys_match_official(ours, manifest):
     cfg = load_config(ours)
     m = json.loads(fixture_path("manifests", f"{manifest}.json").read_text())
     official = {e["key"]: tuple(e["shape"]) for e in m["state_dict"]}
-    shapes = convert.param_shapes(cfg)
+    shapes = keymap.param_shapes(cfg)
     ours_official = {}
     for path, shape in shapes.items():
-        key = convert.flax_path_to_official(path)
-        ours_official[key] = convert._expected_official_shape(shape, path[-1])
+        key = keymap.flax_path_to_official(path)
+        ours_official[key] = keymap.official_shape(shape, path[-1])
     unused = sorted(set(official) - set(ours_official))
-    assert unused == sorted(k for k in convert.UNUSED_OFFICIAL_KEYS if k in official), unused
+    assert unused == sorted(k for k in keymap.UNUSED_OFFICIAL_KEYS if k in official), unused
     assert not set(ours_official) - set(official)
     wrong = {k: (v, official[k]) for k, v in ours_official.items() if official[k] != v}
     assert not wrong, wrong
@@ -55,7 +55,7 @@ def test_vit_l_exact_count():
     # docs/official_behaviour.md §1.10: 347,004,802 official elements, of which mask_token (1024),
     # register_tokens (1024) and the final norm (2048) are never read by V1.
     cfg = load_config("vit_l")
-    n = sum(int(np.prod(s)) for s in convert.param_shapes(cfg).values())
+    n = sum(int(np.prod(s)) for s in keymap.param_shapes(cfg).values())
     assert n == 347_004_802 - 4096
 
 
@@ -96,7 +96,7 @@ def test_every_config_is_a_complete_experiment(name):
     assert "remat" in c.model and "preflight" in c and "memory_budget_gb" in c
     settings = step_settings(c)
     assert settings["loss"]["invariance_weight"] == 0.1
-    shapes = convert.param_shapes(cfg)
+    shapes = keymap.param_shapes(cfg)
     abstract = {}
     for path, shape in shapes.items():
         node = abstract

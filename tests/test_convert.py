@@ -20,8 +20,8 @@ from flax import traverse_util
 from safetensors import safe_open
 from safetensors.numpy import load_file, save_file
 
-from unidepth_jax import checkpoints, cli, convert
-from unidepth_jax.config import ModelConfig
+from unidepth_jax import cli, formats, keymap
+from unidepth_jax.config import ConfigError, ModelConfig, load_config
 
 CONFIGS = Path(__file__).parent.parent / "configs"
 MANIFESTS = {
@@ -35,9 +35,9 @@ MANIFESTS = {
 }
 
 
-def load_config(name: str) -> ModelConfig:
+def repo_config(name: str) -> ModelConfig:
     """ModelConfig of configs/<name>.py."""
-    return convert.load_config(CONFIGS / f"{name}.py")
+    return load_config(CONFIGS / f"{name}.py")
 
 
 class Tagged:
@@ -65,33 +65,33 @@ def lazy_state_dict(name: str) -> dict[str, Tagged]:
 @pytest.mark.parametrize("name", list(MANIFESTS))
 def test_manifest_converts_and_back(name):
     """Every manifest key is consumed or kept aside, every param filled, and back again."""
-    cfg = load_config(MANIFESTS[name])
+    cfg = repo_config(MANIFESTS[name])
     sd = lazy_state_dict(name)
     backbone = name.startswith("dinov2")
     prefix = "pixel_encoder." if backbone else ""
-    assert convert.is_backbone_only(sd) == backbone
-    extras = convert.check_state_dict(sd, cfg)
-    shapes = convert.param_shapes(cfg)
+    assert keymap.is_backbone_only(sd) == backbone
+    extras = keymap.check_state_dict(sd, cfg)
+    shapes = keymap.param_shapes(cfg)
     if backbone:
         shapes = {p: s for p, s in shapes.items() if p[0] == "pixel_encoder"}
     seen = set()
-    for path, arr in convert.iter_params(sd, cfg):
-        src = sd[convert.flax_path_to_official(path).removeprefix(prefix)]
+    for path, arr in keymap.iter_params(sd, cfg):
+        src = sd[keymap.flax_path_to_official(path).removeprefix(prefix)]
         assert arr.shape == shapes[path] and arr.dtype == np.float32, path
         # Converting back reproduces the source tensor exactly (keys, layout, values).
-        back = convert.flax_to_official_leaf(arr, path[-1])
+        back = keymap.flax_to_official_leaf(arr, path[-1])
         assert np.array_equal(back, src[...]), path
         seen.add(path)
     assert seen == set(shapes), "unfilled params"
-    consumed = {prefix + k for k in sd} - {convert.flax_path_to_official(p) for p in seen}
+    consumed = {prefix + k for k in sd} - {keymap.flax_path_to_official(p) for p in seen}
     assert consumed == set(extras), "leftover keys"
-    assert set(extras) <= set(convert.UNUSED_OFFICIAL_KEYS)
+    assert set(extras) <= set(keymap.UNUSED_OFFICIAL_KEYS)
     # Each tensor read once by the converter (and once above); kept-aside ones never.
     assert all(v.reads == (0 if prefix + k in extras else 2) for k, v in sd.items())
     # The whole tree converts back to the manifest's keys and shapes (views only: no copies).
-    lazy = {p: np.broadcast_to(np.float32(0), s) for p, s in convert.param_shapes(cfg).items()}
-    unused = convert.unused_shapes(cfg)
-    view = convert.official_view(
+    lazy = {p: np.broadcast_to(np.float32(0), s) for p, s in keymap.param_shapes(cfg).items()}
+    unused = keymap.unused_shapes(cfg)
+    view = keymap.official_view(
         traverse_util.unflatten_dict(lazy),
         {k: np.broadcast_to(np.float32(0), s) for k, s in unused.items()},
     )
@@ -106,26 +106,26 @@ def test_manifest_converts_and_back(name):
 
 def test_vit_l_state_dict_counts():
     """698 tensors, 347,004,802 elements, four never read (docs/official_behaviour.md §8.3)."""
-    cfg = load_config("vit_l")
+    cfg = repo_config("vit_l")
     sd = lazy_state_dict("config_v1_vitl14")
     assert len(sd) == 698
     assert sum(int(np.prod(v.shape)) for v in sd.values()) == 347_004_802
-    assert sorted(convert.check_state_dict(sd, cfg)) == sorted(convert.UNUSED_OFFICIAL_KEYS)
+    assert sorted(keymap.check_state_dict(sd, cfg)) == sorted(keymap.UNUSED_OFFICIAL_KEYS)
     sd = lazy_state_dict("config_v1_cnvnxtl")
     assert len(sd) == 695
-    assert convert.check_state_dict(sd, load_config("convnext_l")) == ["pixel_encoder.mask_token"]
+    assert keymap.check_state_dict(sd, repo_config("convnext_l")) == ["pixel_encoder.mask_token"]
 
 
 # ---- strictness: named, grouped errors ----
 
 
 def test_renamed_key_is_named():
-    cfg = load_config("vit_l")
+    cfg = repo_config("vit_l")
     sd = lazy_state_dict("config_v1_vitl14")
     key = "pixel_decoder.depth_layer.layers_16.0.q.weight"
     sd["pixel_decoder.depth_layer.layers_16.0.query.weight"] = sd.pop(key)
-    with pytest.raises(convert.CheckpointMismatchError) as e:
-        convert.check_state_dict(sd, cfg)
+    with pytest.raises(keymap.CheckpointMismatchError) as e:
+        keymap.check_state_dict(sd, cfg)
     msg = str(e.value)
     assert "1 key(s) the model needs are missing" in msg and f"{key} (expected (512, 512))" in msg
     assert "1 unknown key(s)" in msg and "layers_16.0.query.weight (512, 512)" in msg
@@ -133,21 +133,21 @@ def test_renamed_key_is_named():
 
 
 def test_missing_key_is_named():
-    cfg = load_config("convnext_l")
+    cfg = repo_config("convnext_l")
     sd = lazy_state_dict("config_v1_cnvnxtl")
     del sd["pixel_encoder.stages.2.blocks.26.gamma"]
-    with pytest.raises(convert.CheckpointMismatchError, match=r"blocks\.26\.gamma \(expected"):
-        list(convert.iter_params(sd, cfg))
+    with pytest.raises(keymap.CheckpointMismatchError, match=r"blocks\.26\.gamma \(expected"):
+        list(keymap.iter_params(sd, cfg))
     assert all(v.reads == 0 for v in sd.values()), "nothing is read before the check"
 
 
 def test_wrong_shape_is_named():
-    cfg = load_config("vit_b")
+    cfg = repo_config("vit_b")
     sd = lazy_state_dict("config_v1_vitb14")
     sd["pixel_encoder.blocks.7.mlp.fc1.weight"] = Tagged(0, (3072, 1024))
     sd["pixel_encoder.mask_token"] = Tagged(0, (1, 1024))  # kept-aside keys are checked too
-    with pytest.raises(convert.CheckpointMismatchError) as e:
-        convert.state_dict_to_params(sd, cfg)
+    with pytest.raises(keymap.CheckpointMismatchError) as e:
+        keymap.state_dict_to_params(sd, cfg)
     msg = str(e.value)
     assert "2 key(s) have the wrong shape" in msg
     assert "blocks.7.mlp.fc1.weight: checkpoint (3072, 1024) vs model (3072, 768)" in msg
@@ -156,8 +156,8 @@ def test_wrong_shape_is_named():
 
 def test_many_mismatches_are_grouped_and_truncated():
     """A ViT-L checkpoint against the ViT-B config: grouped by module, long lists cut."""
-    with pytest.raises(convert.CheckpointMismatchError) as e:
-        convert.check_state_dict(lazy_state_dict("config_v1_vitl14"), load_config("vit_b"))
+    with pytest.raises(keymap.CheckpointMismatchError) as e:
+        keymap.check_state_dict(lazy_state_dict("config_v1_vitl14"), repo_config("vit_b"))
     msg = str(e.value)
     assert "ViT embed_dim=768 depth=12" in msg and "... and" in msg
     assert "[pixel_encoder.blocks.*] (* = 12-23) 168 key(s):" in msg  # unknown blocks
@@ -170,22 +170,20 @@ def test_dinov2_registers_checkpoint_is_rejected():
     """A registers DINOv2 (reg4) has (1, 4, D) register_tokens: V1 runs without registers."""
     sd = lazy_state_dict("dinov2_vits14_pretrain")
     sd["register_tokens"] = Tagged(0, (1, 4, 384))
-    with pytest.raises(convert.CheckpointMismatchError, match=r"register_tokens: checkpoint"):
-        convert.check_state_dict(sd, load_config("vit_s"))
+    with pytest.raises(keymap.CheckpointMismatchError, match=r"register_tokens: checkpoint"):
+        keymap.check_state_dict(sd, repo_config("vit_s"))
 
 
 def test_dinov2_needs_a_vit_config():
-    with pytest.raises(convert.CheckpointMismatchError, match="needs a ViT model config"):
-        convert.check_state_dict(
-            lazy_state_dict("dinov2_vits14_pretrain"), load_config("convnext_l")
+    with pytest.raises(keymap.CheckpointMismatchError, match="needs a ViT model config"):
+        keymap.check_state_dict(
+            lazy_state_dict("dinov2_vits14_pretrain"), repo_config("convnext_l")
         )
 
 
 def test_dinov2_through_state_dict_to_params_hints():
-    with pytest.raises(convert.CheckpointMismatchError, match="dinov2_to_params"):
-        convert.state_dict_to_params(
-            lazy_state_dict("dinov2_vits14_pretrain"), load_config("vit_s")
-        )
+    with pytest.raises(keymap.CheckpointMismatchError, match="dinov2_to_params"):
+        keymap.state_dict_to_params(lazy_state_dict("dinov2_vits14_pretrain"), repo_config("vit_s"))
 
 
 # ---- normalisation ----
@@ -193,7 +191,7 @@ def test_dinov2_through_state_dict_to_params_hints():
 
 def test_block_chunks_and_wrappers():
     """DINOv2 `block_chunks` naming, `module.` prefixes and a "model" wrapper all map back."""
-    cfg = load_config("vit_s")
+    cfg = repo_config("vit_s")
     plain = lazy_state_dict("dinov2_vits14_pretrain")
     chunked = {}
     for k, v in plain.items():
@@ -202,12 +200,12 @@ def test_block_chunks_and_wrappers():
             k = f"blocks.{i // 3}.{k.removeprefix('blocks.')}"  # 4 chunks of 3 blocks
         chunked[f"module.{k}"] = v
     wrapped = {"model": chunked, "epoch": 3}
-    assert "blocks.3.2.attn.qkv.weight" not in convert.normalize_state_dict(wrapped)
-    assert convert.check_state_dict(wrapped, cfg) == convert.check_state_dict(plain, cfg)
-    a = dict(convert.iter_params(wrapped, cfg))
-    for path, arr in convert.iter_params(plain, cfg):
+    assert "blocks.3.2.attn.qkv.weight" not in keymap.normalize_state_dict(wrapped)
+    assert keymap.check_state_dict(wrapped, cfg) == keymap.check_state_dict(plain, cfg)
+    a = dict(keymap.iter_params(wrapped, cfg))
+    for path, arr in keymap.iter_params(plain, cfg):
         assert np.array_equal(a[path], arr)
-    assert convert.unwrap_state_dict({"state_dict": {"a": 1}}) == {"a": 1}
+    assert formats.unwrap_state_dict({"state_dict": {"a": 1}}) == {"a": 1}
 
 
 # ---- docs/official_behaviour.md §6.5: the fresh decoder ----
@@ -222,10 +220,10 @@ def test_init_decoder_follows_reference_9_5():
     """
     import jax
 
-    cfg = convert.load_config(fixture_path("tiny_a", "config.json"))
-    dec = convert.init_decoder(cfg, jax.random.PRNGKey(0))  # the DINOv2 test's seed: one compile
+    cfg = load_config(fixture_path("tiny_a", "config.json"))
+    dec = keymap.init_decoder(cfg, jax.random.PRNGKey(0))  # the DINOv2 test's seed: one compile
     flat = traverse_util.flatten_dict(dec)
-    want = {p[1:]: s for p, s in convert.param_shapes(cfg).items() if p[0] == "pixel_decoder"}
+    want = {p[1:]: s for p, s in keymap.param_shapes(cfg).items() if p[0] == "pixel_decoder"}
     assert {p: v.shape for p, v in flat.items()} == want
     for path, v in flat.items():
         name, leaf = "/".join(path), path[-1]
@@ -254,13 +252,13 @@ def tiny_sd():
 @pytest.mark.parametrize("low", ["bfloat16", "float16"])
 def test_low_precision_sources(tiny_sd, low, tmp_path):
     """fp16/bf16 checkpoints: float32 params by default (exact), or kept; export is bitwise."""
-    cfg = convert.load_config(fixture_path("tiny_a", "config.json"))
-    dt = convert.resolve_dtype(low)
+    cfg = load_config(fixture_path("tiny_a", "config.json"))
+    dt = keymap.resolve_dtype(low)
     src = {k: v.astype(dt) for k, v in tiny_sd.items()}
-    checkpoints.write_safetensors(tmp_path / "low.safetensors", src)
-    sd = checkpoints.read_safetensors(tmp_path / "low.safetensors")
-    p32, e32 = convert.state_dict_to_params(sd, cfg)
-    keep, ekeep = convert.state_dict_to_params(sd, cfg, dtype="keep")
+    formats.write_safetensors(tmp_path / "low.safetensors", src)
+    sd = formats.read_safetensors(tmp_path / "low.safetensors")
+    p32, e32 = keymap.state_dict_to_params(sd, cfg)
+    keep, ekeep = keymap.state_dict_to_params(sd, cfg, dtype="keep")
     f32, fk = traverse_util.flatten_dict(p32), traverse_util.flatten_dict(keep)
     assert {v.dtype for v in f32.values()} == {np.dtype(np.float32)}
     assert {v.dtype for v in fk.values()} == {dt}
@@ -268,21 +266,21 @@ def test_low_precision_sources(tiny_sd, low, tmp_path):
         assert np.array_equal(f32[p], fk[p].astype(np.float32))
     # Kept: bitwise back. Upcast to float32: bitwise back after casting down on export.
     for params, extras, export_dtype in ((keep, ekeep, None), (p32, e32, low)):
-        back = convert.params_to_state_dict(params, extras, dtype=export_dtype)
+        back = keymap.params_to_state_dict(params, extras, dtype=export_dtype)
         assert set(back) == set(src)
         for k in src:
             assert back[k].dtype == dt and back[k].tobytes() == src[k].tobytes(), k
-    back32 = convert.params_to_state_dict(p32, e32)
+    back32 = keymap.params_to_state_dict(p32, e32)
     assert {v.dtype for v in back32.values()} == {np.dtype(np.float32)}
 
 
 def test_resolve_dtype():
-    assert convert.resolve_dtype("keep") is None and convert.resolve_dtype(None) is None
-    assert convert.resolve_dtype("bfloat16") == ml_dtypes.bfloat16
+    assert keymap.resolve_dtype("keep") is None and keymap.resolve_dtype(None) is None
+    assert keymap.resolve_dtype("bfloat16") == ml_dtypes.bfloat16
     with pytest.raises(ValueError, match="unknown dtype"):
-        convert.resolve_dtype("float8")
+        keymap.resolve_dtype("float8")
     ints = np.arange(3)
-    assert convert.cast(ints, "bfloat16").dtype == ints.dtype  # only floating tensors cast
+    assert keymap.cast(ints, "bfloat16").dtype == ints.dtype  # only floating tensors cast
 
 
 # ---- safetensors IO without torch ----
@@ -299,7 +297,7 @@ def test_safetensors_writer_and_reader_match_the_library(tmp_path):
         "empty": np.zeros((0, 3), np.float32),
     }
     ours = tmp_path / "ours.safetensors"
-    checkpoints.write_safetensors(ours, tensors, metadata={"format": "pt"})
+    formats.write_safetensors(ours, tensors, metadata={"format": "pt"})
     with safe_open(str(ours), framework="numpy") as f:  # the reference reader
         assert f.metadata() == {"format": "pt"}
         assert sorted(f.keys()) == sorted(tensors)
@@ -309,7 +307,7 @@ def test_safetensors_writer_and_reader_match_the_library(tmp_path):
     lib = tmp_path / "lib.safetensors"
     save_file(tensors, str(lib))  # the reference writer (it can write bf16, not read it)
     for path in (ours, lib):
-        back = checkpoints.read_safetensors(path)
+        back = formats.read_safetensors(path)
         assert sorted(back) == sorted(tensors)
         for k, v in tensors.items():
             got = back[k][...]
@@ -320,33 +318,31 @@ def test_safetensors_writer_and_reader_match_the_library(tmp_path):
 def test_safetensors_reader_errors(tmp_path):
     bad = tmp_path / "bad.safetensors"
     bad.write_bytes(b"\x05\x00\x00\x00\x00\x00\x00\x00{oops")
-    with pytest.raises(checkpoints.CheckpointError, match="not a safetensors file"):
-        checkpoints.read_safetensors(bad)
+    with pytest.raises(formats.CheckpointError, match="not a safetensors file"):
+        formats.read_safetensors(bad)
     good = tmp_path / "good.safetensors"
-    checkpoints.write_safetensors(good, {"a": np.ones((64,), np.float32)})
+    formats.write_safetensors(good, {"a": np.ones((64,), np.float32)})
     cut = tmp_path / "cut.safetensors"
     cut.write_bytes(good.read_bytes()[:-16])
-    with pytest.raises(checkpoints.CheckpointError, match="truncated"):
-        checkpoints.read_safetensors(cut)
+    with pytest.raises(formats.CheckpointError, match="truncated"):
+        formats.read_safetensors(cut)
 
 
 # ---- configs ----
 
 
 def test_load_config_forms(tmp_path):
-    ours = convert.load_config(CONFIGS / "vit_l.py")
+    ours = load_config(CONFIGS / "vit_l.py")
     official = json.loads(fixture_path("manifests", "config_v1_vitl14.json").read_text())["config"]
     (tmp_path / "official.json").write_text(json.dumps(official))
     # remat is a training setting of configs/vit_l.py, not part of the official config.
-    assert convert.load_config(tmp_path / "official.json") == dataclasses.replace(
-        ours, remat="none"
-    )
+    assert load_config(tmp_path / "official.json") == dataclasses.replace(ours, remat="none")
     (tmp_path / "ours.json").write_text(json.dumps(ours.to_dict()))
-    assert convert.load_config(tmp_path / "ours.json") == ours
+    assert load_config(tmp_path / "ours.json") == ours
     meta = {"format": "unidepth-jax", "version": 1, "model": ours.to_dict()}
     (tmp_path / "unidepth.json").write_text(json.dumps(meta))
-    assert convert.load_config(tmp_path) == ours  # a folder with unidepth.json
-    assert convert.load_config(fixture_path("tiny_c")).encoder.kind == "convnext"
+    assert load_config(tmp_path) == ours  # a folder with unidepth.json
+    assert load_config(fixture_path("tiny_c")).encoder.kind == "convnext"
 
 
 @pytest.mark.parametrize(
@@ -367,13 +363,13 @@ def test_load_config_forms(tmp_path):
 )
 def test_unparseable_configs(tmp_path, name, text, match):
     (tmp_path / name).write_text(text)
-    with pytest.raises(convert.ConfigError, match=match):
-        convert.load_config(tmp_path / name)
+    with pytest.raises(ConfigError, match=match):
+        load_config(tmp_path / name)
 
 
 def test_missing_config():
-    with pytest.raises(convert.ConfigError, match="does not exist"):
-        convert.load_config("/nonexistent/config.py")
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config("/nonexistent/config.py")
 
 
 # ---- CLI errors (no model is run) ----
@@ -417,8 +413,8 @@ def test_cli_errors(tmp_path, tiny_sd):
 def test_torch_missing_is_a_clear_error(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "torch", None)  # as if torch were not installed
     (tmp_path / "w.pth").write_bytes(b"PK")
-    with pytest.raises(checkpoints.MissingDependencyError, match="pip install torch"):
-        checkpoints.read_state_dict(tmp_path / "w.pth")
+    with pytest.raises(formats.MissingDependencyError, match="pip install torch"):
+        formats.read_state_dict(tmp_path / "w.pth")
     code, err = run_cli(tmp_path / "w.pth", tmp_path / "o", "--config", CONFIGS / "tiny.py")
     assert code == 2 and "convert it to .safetensors" in err
 
@@ -428,10 +424,10 @@ def test_torch_missing_is_a_clear_error(tmp_path, monkeypatch):
 
 def test_hub_without_huggingface_hub(monkeypatch):
     monkeypatch.setitem(sys.modules, "huggingface_hub", None)
-    with pytest.raises(checkpoints.MissingDependencyError, match="pip install huggingface_hub"):
-        checkpoints.resolve_hub("hf://lpiccinelli/unidepth-v1-vitl14")
-    with pytest.raises(checkpoints.CheckpointError, match="hf://owner/name"):
-        checkpoints.resolve_hub("hf://unidepth-v1-vitl14")
+    with pytest.raises(formats.MissingDependencyError, match="pip install huggingface_hub"):
+        formats.resolve_hub("hf://lpiccinelli/unidepth-v1-vitl14")
+    with pytest.raises(formats.CheckpointError, match="hf://owner/name"):
+        formats.resolve_hub("hf://unidepth-v1-vitl14")
 
 
 def _fake_hub(raise_for: dict) -> types.ModuleType:
@@ -483,15 +479,15 @@ def test_hub_errors(monkeypatch, raise_for, match):
     hub = _fake_hub(raise_for)
     monkeypatch.setitem(sys.modules, "huggingface_hub", hub)
     monkeypatch.setitem(sys.modules, "huggingface_hub.errors", hub.errors)
-    with pytest.raises(checkpoints.HubDownloadError, match=match):
-        checkpoints.resolve_hub("hf://lpiccinelli/unidepth-v1-vitl14")
+    with pytest.raises(formats.HubDownloadError, match=match):
+        formats.resolve_hub("hf://lpiccinelli/unidepth-v1-vitl14")
 
 
 def test_hub_download_falls_back_to_bin(monkeypatch):
     hub = _fake_hub({"model.safetensors": "EntryNotFoundError"})
     monkeypatch.setitem(sys.modules, "huggingface_hub", hub)
     monkeypatch.setitem(sys.modules, "huggingface_hub.errors", hub.errors)
-    got = checkpoints.resolve_hub("hf://lpiccinelli/unidepth-v1-cnvnxtl@v1")
+    got = formats.resolve_hub("hf://lpiccinelli/unidepth-v1-cnvnxtl@v1")
     assert got == Path("/cache/lpiccinelli/unidepth-v1-cnvnxtl/snapshots/abc")
     assert [c[1] for c in hub.calls] == ["config.json", "model.safetensors", "pytorch_model.bin"]
     assert {c[2] for c in hub.calls} == {"v1"}

@@ -15,8 +15,9 @@ from conftest import PARITY_TOL, fixture_path, load_npz, nhwc, rel_err
 from flax import traverse_util
 from safetensors.numpy import load_file, save_file
 
-from unidepth_jax import checkpoints, convert
+from unidepth_jax import checkpoints, formats, keymap
 from unidepth_jax import cli as unidepth_cli
+from unidepth_jax.config import load_config
 from unidepth_jax.inference import UniDepthV1
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -62,9 +63,9 @@ def test_layout(converted):
     meta = json.loads((out / "unidepth.json").read_text())
     assert meta["format"] == "unidepth-jax" and meta["version"] == 1
     assert meta["dtype"] == "float32" and "model.safetensors" in meta["source"]
-    assert meta["model"] == convert.load_config(fixture_path("tiny_a")).to_dict()
-    extras = checkpoints.read_safetensors(out / "extras" / "official_unused.safetensors")
-    assert sorted(extras) == sorted(convert.UNUSED_OFFICIAL_KEYS)
+    assert meta["model"] == load_config(fixture_path("tiny_a")).to_dict()
+    extras = formats.read_safetensors(out / "extras" / "official_unused.safetensors")
+    assert sorted(extras) == sorted(keymap.UNUSED_OFFICIAL_KEYS)
     assert not list(out.parent.glob("ckpt.*")), "no temporary folders left"
 
 
@@ -100,8 +101,8 @@ def test_torch_export_is_bitwise(name, converted, tmp_path):
         "model.safetensors",
     ]
     cfg, params, extras = checkpoints.load_official(tmp_path / "official")
-    assert cfg == convert.load_config(fixture_path(name))
-    assert_bitwise_state_dicts(convert.params_to_state_dict(params, extras), original)
+    assert cfg == load_config(fixture_path(name))
+    assert_bitwise_state_dicts(keymap.params_to_state_dict(params, extras), original)
 
 
 def test_bfloat16_checkpoints(converted, tmp_path):
@@ -116,7 +117,7 @@ def test_bfloat16_checkpoints(converted, tmp_path):
     assert_same_params(cast, params)
     assert cli("--to-torch", tmp_path / "bf16.safetensors", out) == 0
     assert cli("--to-torch", tmp_path / "f32.safetensors", out, "--dtype", "float32") == 0
-    bf = checkpoints.read_safetensors(tmp_path / "bf16.safetensors")
+    bf = formats.read_safetensors(tmp_path / "bf16.safetensors")
     f32 = load_file(tmp_path / "f32.safetensors")
     original = load_file(fixture_path("tiny_a", "model.safetensors"))
     for k, v in original.items():
@@ -139,7 +140,7 @@ def test_existing_out_and_atomicity(converted, tmp_path, monkeypatch):
     def boom(*a, **k):
         raise OSError("disk full")
 
-    monkeypatch.setattr(checkpoints, "write_safetensors", boom)
+    monkeypatch.setattr(formats, "write_safetensors", boom)
     with pytest.raises(OSError, match="disk full"):
         checkpoints.save(tmp_path / "half", cfg, params, extras)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
@@ -155,19 +156,19 @@ def test_incomplete_and_foreign_folders(converted, tmp_path):
     shutil.copytree(converted["tiny_a"], bad)
     meta = json.loads((bad / "unidepth.json").read_text())
     (bad / "unidepth.json").write_text(json.dumps({**meta, "version": 2}))
-    with pytest.raises(checkpoints.CheckpointError, match="format version 2"):
+    with pytest.raises(formats.CheckpointError, match="format version 2"):
         UniDepthV1.from_pretrained(bad)
     (bad / "unidepth.json").unlink()  # as if the copy stopped before the end
-    with pytest.raises(checkpoints.CheckpointError, match="incomplete"):
+    with pytest.raises(formats.CheckpointError, match="incomplete"):
         UniDepthV1.from_pretrained(bad)
     (tmp_path / "cfg_only").mkdir()
     shutil.copy(fixture_path("tiny_a", "config.json"), tmp_path / "cfg_only")
-    with pytest.raises(checkpoints.CheckpointError, match="has no weights"):
+    with pytest.raises(formats.CheckpointError, match="has no weights"):
         UniDepthV1.from_pretrained(tmp_path / "cfg_only")
     # A params tree that does not match its config is refused, by name.
     cfg, params, _ = checkpoints.load_official(fixture_path("tiny_a"))
     del params["pixel_decoder"]["camera_layer"]["latents_pos"]
-    with pytest.raises(convert.CheckpointMismatchError, match="camera_layer/latents_pos"):
+    with pytest.raises(keymap.CheckpointMismatchError, match="camera_layer/latents_pos"):
         checkpoints.save(tmp_path / "x", cfg, params)
 
 
@@ -192,10 +193,10 @@ def test_dinov2_backbone_to_training_init(tiny_a, tmp_path):
     cfg2, got, extras = checkpoints.load_converted(out, to_host=True)
     assert cfg2 == cfg
     assert_same_params(got["pixel_encoder"], params["pixel_encoder"])
-    assert_same_params(got["pixel_decoder"], convert.init_decoder(cfg, jax.random.PRNGKey(0)))
+    assert_same_params(got["pixel_decoder"], keymap.init_decoder(cfg, jax.random.PRNGKey(0)))
     assert not extras["pixel_encoder.register_tokens"].any()
     # The Python API that training's init calls gives the same tree.
-    p2, e2 = convert.dinov2_to_params(backbone, cfg, jax.random.PRNGKey(0))
+    p2, e2 = keymap.dinov2_to_params(backbone, cfg, jax.random.PRNGKey(0))
     assert_same_params(p2, got)
     assert sorted(e2) == sorted(extras)
     # Exported, it is a complete official state dict (what the official loader would hold).

@@ -9,7 +9,8 @@ from conftest import fixture_path
 from flax import traverse_util
 from safetensors.numpy import load_file
 
-from unidepth_jax import checkpoints, cli, convert
+from unidepth_jax import checkpoints, cli, formats, keymap
+from unidepth_jax.config import load_config
 
 torch = pytest.importorskip("torch", reason="torch is optional: only .bin/.pth need it")
 
@@ -47,7 +48,7 @@ def test_pth_with_wrapper_and_module_prefix(official, tiny_a, tmp_path):
     _, got, extras = checkpoints.load_converted(out, to_host=True)
     a, b = traverse_util.flatten_dict(got), traverse_util.flatten_dict(params)
     assert set(a) == set(b) and all(a[p].tobytes() == b[p].tobytes() for p in a)
-    assert sorted(extras) == sorted(convert.UNUSED_OFFICIAL_KEYS)
+    assert sorted(extras) == sorted(keymap.UNUSED_OFFICIAL_KEYS)
 
 
 def test_official_folder_with_pytorch_model_bin(official, tiny_a, tmp_path):
@@ -65,15 +66,15 @@ def test_bf16_bin_keeps_bits(official, tmp_path):
     src = tmp_path / "bf16.bin"
     sd = to_torch(official, torch.bfloat16)
     torch.save(sd, src)
-    lazy = checkpoints.read_torch(src)
+    lazy = formats.read_torch(src)
     assert {v.dtype for v in lazy.values()} == {np.dtype(ml_dtypes.bfloat16)}
-    cfg = convert.load_config(fixture_path("tiny_a", "config.json"))
-    params, extras = convert.state_dict_to_params(lazy, cfg, dtype="keep")
-    back = convert.params_to_state_dict(params, extras)
+    cfg = load_config(fixture_path("tiny_a", "config.json"))
+    params, extras = keymap.state_dict_to_params(lazy, cfg, dtype="keep")
+    back = keymap.params_to_state_dict(params, extras)
     for k, t in sd.items():
         assert back[k].dtype == ml_dtypes.bfloat16
         assert back[k].view(np.int16).tobytes() == t.view(torch.int16).numpy().tobytes(), k
-    p32, _ = convert.state_dict_to_params(lazy, cfg)  # default: exact float32 upcast
+    p32, _ = keymap.state_dict_to_params(lazy, cfg)  # default: exact float32 upcast
     for path, v in traverse_util.flatten_dict(p32).items():
         assert v.dtype == np.float32
         assert np.array_equal(v, traverse_util.flatten_dict(params)[path].astype(np.float32))
@@ -90,9 +91,9 @@ def test_weights_only_refuses_pickled_code(tmp_path, capsys):
     src = tmp_path / "evil.pth"
     with open(src, "wb") as f:
         pickle.dump({"x": Payload()}, f, protocol=2)
-    with pytest.raises(checkpoints.CheckpointError, match="weights_only=True"):
-        checkpoints.read_torch(src)
+    with pytest.raises(formats.CheckpointError, match="weights_only=True"):
+        formats.read_torch(src)
     assert "pickle code ran" not in capsys.readouterr().out
     torch.save({"a": torch.zeros(2), "note": "text"}, tmp_path / "mixed.pth")
-    with pytest.raises(checkpoints.CheckpointError, match="not tensors: \\['note'\\]"):
-        checkpoints.read_torch(tmp_path / "mixed.pth")
+    with pytest.raises(formats.CheckpointError, match="not tensors: \\['note'\\]"):
+        formats.read_torch(tmp_path / "mixed.pth")

@@ -19,8 +19,8 @@ from flax import traverse_util
 from hypothesis import example, given
 from hypothesis import strategies as st
 
-from unidepth_jax import checkpoints, convert
-from unidepth_jax.checkpoints import CheckpointError
+from unidepth_jax import checkpoints, formats, keymap
+from unidepth_jax.formats import CheckpointError
 
 json_value = st.recursive(
     st.one_of(
@@ -130,7 +130,7 @@ def test_read_safetensors_any_damage(tmp_path_factory, f):
     path = tmp_path_factory.mktemp("st") / "model.safetensors"
     path.write_bytes(data)
     try:
-        tensors = checkpoints.read_safetensors(path)
+        tensors = formats.read_safetensors(path)
         arrays = {k: t[...] for k, t in tensors.items()}
     except ValueError as e:
         assert isinstance(e, CheckpointError), repr(e)
@@ -154,11 +154,11 @@ def official_sd() -> dict:
     """The tiny_a state dict, read once (not a fixture: hypothesis would print it on failure)."""
     if not _SD:
         path = fixture_path("tiny_a", "model.safetensors")
-        _SD.update({k: v[...] for k, v in checkpoints.read_safetensors(path).items()})
+        _SD.update({k: v[...] for k, v in formats.read_safetensors(path).items()})
     return _SD
 
 
-KEYS = sorted(k for k in checkpoints.read_safetensors(fixture_path("tiny_a", "model.safetensors")))
+KEYS = sorted(k for k in formats.read_safetensors(fixture_path("tiny_a", "model.safetensors")))
 
 
 @st.composite
@@ -205,10 +205,10 @@ def test_official_folder_any_key_change(tmp_path_factory, change):
         sd[key] = np.float32(0)
     d = tmp_path_factory.mktemp("off")
     shutil.copy(fixture_path("tiny_a", "config.json"), d / "config.json")
-    checkpoints.write_safetensors(d / "model.safetensors", sd)
+    formats.write_safetensors(d / "model.safetensors", sd)
     try:
         checkpoints.load(d)
-    except convert.CheckpointMismatchError as e:
+    except keymap.CheckpointMismatchError as e:
         # A renamed unused tensor (mask_token) is reported under its new, unknown name.
         renamed = [detail] if what == "rename" else []
         assert_named(e, key, "pixel_decoder.unknown_extra", *renamed)
@@ -216,7 +216,7 @@ def test_official_folder_any_key_change(tmp_path_factory, change):
         return
     outcome(None)
     # Loads: a float dtype change, or a tensor V1 never reads deleted (register_tokens).
-    benign = what == "delete" and key in convert.UNUSED_OFFICIAL_KEYS
+    benign = what == "delete" and key in keymap.UNUSED_OFFICIAL_KEYS
     assert benign or (what == "dtype" and np.issubdtype(detail, np.floating)), f"{change} loaded"
 
 
@@ -274,7 +274,7 @@ def test_config_and_weights_of_different_architectures(tmp_path, config, weights
     (tmp_path / "model.safetensors").symlink_to(
         fixture_path(weights, "model.safetensors").resolve()
     )
-    with pytest.raises(convert.CheckpointMismatchError) as e:
+    with pytest.raises(keymap.CheckpointMismatchError) as e:
         checkpoints.load(tmp_path)
     assert_named(e.value, "missing", "unknown")
 
@@ -318,7 +318,7 @@ def test_converted_folder_any_damaged_file(tmp_path_factory, converted, data, da
     try:
         _, params = checkpoints.load(dst)
     except ValueError as e:
-        assert isinstance(e, CheckpointError | convert.CheckpointMismatchError), repr(e)
+        assert isinstance(e, CheckpointError | keymap.CheckpointMismatchError), repr(e)
         assert_named(e, str(dst))
         outcome(e)
         return

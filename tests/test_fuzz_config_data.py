@@ -22,7 +22,7 @@ from hypothesis import event, example, given
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from unidepth_jax import convert
+from unidepth_jax import keymap
 from unidepth_jax.config import ModelConfig, load_experiment, validate_experiment
 from unidepth_jax.data import pipeline, readers
 from unidepth_jax.data.readers import DataError
@@ -82,7 +82,7 @@ def test_model_config_any_change(changes):
         outcome(e)
         return
     outcome(None)
-    shapes = convert.param_shapes(cfg)  # a config that validates builds its model
+    shapes = keymap.param_shapes(cfg)  # a config that validates builds its model
     assert shapes and all(min(s, default=1) >= 1 for s in shapes.values())
 
 

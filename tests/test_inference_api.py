@@ -7,8 +7,8 @@ import pytest
 from conftest import fixture_path, load_npz
 from safetensors.numpy import load_file, save_file
 
-from unidepth_jax.convert import CheckpointMismatchError
 from unidepth_jax.inference import IMAGENET_MEAN, IMAGENET_STD, UniDepthV1, build_infer_fn
+from unidepth_jax.keymap import CheckpointMismatchError
 
 
 @pytest.fixture(scope="module")

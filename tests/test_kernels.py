@@ -9,7 +9,7 @@ import pytest
 from conftest import PARITY_TOL, fixture_path, load_npz, nhwc, rel_err
 from safetensors.numpy import load_file
 
-from unidepth_jax import convert, geometry
+from unidepth_jax import geometry, keymap
 from unidepth_jax.models import layers
 from unidepth_jax.models.unidepth import UniDepthNet
 
@@ -121,7 +121,7 @@ def test_remat_keeps_official_gradients(tiny_a, grad_case, remat):
     # Rematerialised regions show up as checkpoint (remat) equations in the jaxpr.
     assert text.count("checkpoint[") + text.count("remat") > 0, f"remat={remat} did nothing"
     grads = jax.device_get(jax.jit(jax.grad(S))(params))
-    ours = convert.params_to_state_dict(grads)
+    ours = keymap.params_to_state_dict(grads)
     errs = {k: rel_err(ours[k], g) for k, g in ref.items() if np.any(g)}
     worst = max(errs, key=errs.get)
     print(f"\nremat={remat}: worst gradient {worst} {errs[worst]:.1e}")

@@ -7,7 +7,7 @@ import pytest
 from conftest import fixture_path, load_npz, nhwc, rel_err
 from safetensors.numpy import load_file
 
-from unidepth_jax import convert
+from unidepth_jax import keymap
 from unidepth_jax import losses as L
 from unidepth_jax.models.unidepth import UniDepthNet
 
@@ -89,10 +89,10 @@ def test_gradients_match_official(tiny_a):
 
     s, grads = jax.jit(jax.value_and_grad(S))(params)
     assert abs(float(s) - float(z["S"])) <= 1e-7 * float(np.sum(z["S_abs_terms"]))
-    ours = convert.params_to_state_dict(jax.device_get(grads))
+    ours = keymap.params_to_state_dict(jax.device_get(grads))
     errs = {}
     for key, g in ref.items():
-        if key in convert.UNUSED_OFFICIAL_KEYS:
+        if key in keymap.UNUSED_OFFICIAL_KEYS:
             assert not np.any(g), key  # never read, so never a gradient
             continue
         if not np.any(g):
@@ -103,7 +103,7 @@ def test_gradients_match_official(tiny_a):
     worst = max(errs, key=errs.get)
     print(f"\ngradients: {len(errs)} tensors, worst {worst} {errs[worst]:.1e}")
     assert errs[worst] < 1e-4
-    zero = [k for k, g in ref.items() if not np.any(g) and k not in convert.UNUSED_OFFICIAL_KEYS]
+    zero = [k for k, g in ref.items() if not np.any(g) and k not in keymap.UNUSED_OFFICIAL_KEYS]
     assert sorted(zero) == [
         "pixel_encoder.patch_embed.proj.bias",
         "pixel_encoder.patch_embed.proj.weight",

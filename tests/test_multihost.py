@@ -29,7 +29,7 @@ import jax
 import numpy as np
 import pytest
 
-from unidepth_jax.train import checkpoint as ckpt
+from unidepth_jax import checkpoints
 
 ROOT = Path(__file__).parent.parent
 WORKER = Path(__file__).parent / "_multihost_worker.py"
@@ -93,7 +93,10 @@ def _logged_steps(workdir):
 
 def _state(workdir, step):
     return [
-        [np.asarray(x) for x in jax.tree.leaves(ckpt.load_params(workdir, ema=e, step=step)[1])]
+        [
+            np.asarray(x)
+            for x in jax.tree.leaves(checkpoints.load_workdir(workdir, ema=e, step=step)[1])
+        ]
         for e in (False, True)
     ]
 
@@ -111,7 +114,7 @@ def test_two_hosts_train_restore_kill_and_preempt(tmp_path, env):
     wa = tmp_path / "A"
     procs = _launch(env, tmp_path, "A", wa, checkpoint_every=1)
     assert _wait(procs, 900) == [0, 0], _tail(tmp_path, "A")
-    assert ckpt.complete_steps(wa) == list(range(1, STEPS + 1))
+    assert checkpoints.complete_steps(wa) == list(range(1, STEPS + 1))
     for step in (4, STEPS):  # every host wrote its part of each checkpoint
         files = sorted(p.name for p in (wa / "checkpoints" / str(step) / "data").glob("*.json"))
         assert files == ["process_0-of-2.json", "process_1-of-2.json"], files
@@ -165,7 +168,7 @@ def test_two_hosts_train_restore_kill_and_preempt(tmp_path, env):
     procs = _launch(env, tmp_path, "C", w1)
     deadline = time.time() + 600
     while time.time() < deadline and all(p.poll() is None for p in procs):
-        if max(ckpt.complete_steps(w1)) >= 6:
+        if max(checkpoints.complete_steps(w1)) >= 6:
             break
         time.sleep(0.05)
     assert all(p.poll() is None for p in procs), _tail(tmp_path, "C")
@@ -175,7 +178,7 @@ def test_two_hosts_train_restore_kill_and_preempt(tmp_path, env):
     # for a busy CI machine); kill it too rather than wait: the restart is what is tested.
     os.kill(procs[0].pid, signal.SIGKILL)
     procs[0].wait()
-    done_c = ckpt.complete_steps(w1)
+    done_c = checkpoints.complete_steps(w1)
     assert max(done_c) < STEPS, done_c
     timings["C"] = time.time() - t
 
@@ -199,7 +202,7 @@ def test_two_hosts_train_restore_kill_and_preempt(tmp_path, env):
     assert len(stops) == 1, stops  # the same step on both hosts
     stop = stops.pop()
     assert resumed_at < stop < STEPS, (resumed_at, stop)
-    assert max(ckpt.complete_steps(w1)) == stop
+    assert max(checkpoints.complete_steps(w1)) == stop
     # D read the same shards as A from where it resumed.
     for i in range(2):
         a = {r["step"]: r["samples"] for r in _records(tmp_path, "A", i)}
@@ -209,7 +212,7 @@ def test_two_hosts_train_restore_kill_and_preempt(tmp_path, env):
 
     # Every checkpoint written by C and D (1-host restore, kill -9 resume, preemption) equals
     # the reference's at the same step.
-    written = [s for s in ckpt.complete_steps(w1) if s > 4]
+    written = [s for s in checkpoints.complete_steps(w1) if s > 4]
     assert written[0] == 6 and written[-1] == stop
     for s in written:
         _assert_same_state(wa, w1, s)

@@ -11,7 +11,7 @@ import pytest
 from conftest import fixture_path
 from flax import traverse_util
 
-from unidepth_jax import convert
+from unidepth_jax import keymap
 from unidepth_jax.train import optim
 
 ROOT = Path(__file__).parent.parent
@@ -69,7 +69,7 @@ def test_hyperparams_of_every_group_and_step(tiny_a):
     meta = json.loads(fixture_path("tiny_a", "optim_official.json").read_text())
     o, total = bench.recipe(meta, "official")
     hp = optim.hyperparams(o, total, optim.is_dinov2(params))
-    key_map = {convert.flax_path_to_official(p): p for p in convert.param_shapes(cfg)}
+    key_map = {keymap.flax_path_to_official(p): p for p in keymap.param_shapes(cfg)}
     labels = traverse_util.flatten_dict(optim.param_labels(params))
     for key in meta["frozen"]:
         assert key not in key_map or labels[key_map[key]] == "frozen", key

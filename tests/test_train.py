@@ -18,7 +18,7 @@ import optax
 import pytest
 from flax import traverse_util
 
-from unidepth_jax import geometry, losses
+from unidepth_jax import checkpoints, geometry, losses
 from unidepth_jax.config import ModelConfig, load_experiment
 from unidepth_jax.data import pipeline
 from unidepth_jax.train import checkpoint as ckpt
@@ -380,8 +380,8 @@ def test_kill9_resume_is_bitwise(tmp_path, env):
         _train_cmd(killed, 16, sync), env=env, capture_output=True, text=True, timeout=900
     )
     assert r.returncode == 0, r.stderr[-3000:]
-    _, pa = ckpt.load_params(ref, ema=False)
-    _, pb = ckpt.load_params(killed, ema=False)
+    _, pa = checkpoints.load_workdir(ref, ema=False)
+    _, pb = checkpoints.load_workdir(killed, ema=False)
     print(f"\nkilled after {kill_at} logged steps (checkpoints then: {sorted(done)})")
     for a, b in zip(jax.tree.leaves(pa), jax.tree.leaves(pb)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -456,7 +456,7 @@ def test_nonfinite_streak_stops_between_log_steps(tmp_path, env, tiny_a):
     done = _complete_checkpoints(wd)
     # Streak 3 after step 3, read one step late: the checkpoint is at step 4 (never 60).
     assert done == [4], done
-    _, p = ckpt.load_params(wd, ema=False)
+    _, p = checkpoints.load_workdir(wd, ema=False)
     assert np.isnan(np.asarray(p["pixel_decoder"]["level_embeds"])).all()  # nothing "fixed"
 
 

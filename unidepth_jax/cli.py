@@ -45,7 +45,7 @@ def _positive(text: str) -> int:
 
 
 def _load_model(ckpt: str):
-    from unidepth_jax.checkpoints import HubDownloadError, MissingDependencyError
+    from unidepth_jax.formats import HubDownloadError, MissingDependencyError
     from unidepth_jax.inference import UniDepthV1
 
     try:

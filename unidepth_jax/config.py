@@ -445,6 +445,51 @@ def load_experiment(path: str | Path) -> ml_collections.ConfigDict:
         ) from e
 
 
+def load_config(spec: Any) -> ModelConfig:
+    """ModelConfig from one of our `configs/*.py`, an official or our JSON, a folder, or a dict."""
+    if isinstance(spec, ModelConfig):
+        return spec
+    if isinstance(spec, Mapping):
+        return _config_from_mapping(dict(spec), "<dict>")
+    path = Path(spec)
+    if path.is_dir():
+        for name in ("unidepth.json", "config.json"):
+            if (path / name).is_file():
+                return load_config(path / name)
+        raise ConfigError(f"{path} has no unidepth.json or config.json")
+    if not path.is_file():
+        raise ConfigError(f"config {path} does not exist")
+    if path.suffix == ".py":
+        experiment = load_experiment(path)
+        try:
+            return ModelConfig.from_dict(experiment.model)
+        except (AttributeError, KeyError, TypeError, ValueError) as e:
+            raise ConfigError(f"config {path}: bad model section: {e}") from None
+    try:
+        d = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ConfigError(f"cannot parse config {path}: {e}") from None
+    if not isinstance(d, dict):
+        raise ConfigError(f"cannot parse config {path}: expected a JSON object")
+    return _config_from_mapping(d, str(path))
+
+
+def _config_from_mapping(d: dict, where: str) -> ModelConfig:
+    try:
+        if d.get("format") == "unidepth-jax":
+            return ModelConfig.from_dict(d["model"])
+        if "model" in d or "config" in d:
+            return ModelConfig.from_official(d)
+        if "encoder" in d or "decoder" in d:
+            return ModelConfig.from_dict(d)
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise ConfigError(f"config {where}: {type(e).__name__}: {e}") from None
+    raise ConfigError(
+        f"config {where} is neither an official UniDepth config (a 'model' section), a "
+        "unidepth.json, nor a ModelConfig dict ('encoder'/'decoder')"
+    )
+
+
 # --------------------------------------------------------------------------------------------
 # Experiment configs (train.py)
 

@@ -54,26 +54,6 @@ class UniDepthNet(nn.Module):
         return out
 
 
-def random_params(cfg: ModelConfig, seed: int = 0) -> dict:
-    """Cheap random params of the right shapes (host RNG, no init trace): for benchmarks.
-
-    LayerNorm scales and LayerScale gammas are ~1, everything else N(0, 0.02).
-    """
-    import numpy as np
-    from flax import traverse_util
-
-    from unidepth_jax import convert
-
-    rng = np.random.default_rng(seed)
-    flat = {}
-    for path, shape in convert.param_shapes(cfg).items():
-        one = path[-1] in ("scale", "gamma")
-        flat[path] = jnp.asarray(
-            float(one) + (1.0 if one else 0.02) * rng.standard_normal(shape, np.float32)
-        )
-    return traverse_util.unflatten_dict(flat)
-
-
 def init_params(cfg: ModelConfig, rng: jax.Array, batch: int = 1) -> dict:
     """Fresh parameters (official init scheme) for `cfg` at its network image shape."""
     x = jnp.zeros((batch, *cfg.image_shape, 3), jnp.float32)

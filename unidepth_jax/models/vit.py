@@ -3,7 +3,7 @@
 Parameter tree mirrors the official `pixel_encoder.*` keys: `patch_embed/proj`, `cls_token`,
 `pos_embed`, `blocks_{i}/{norm1, attn/qkv, attn/proj, ls1, norm2, mlp/fc1, mlp/fc2, ls2}`.
 The official `mask_token`, `register_tokens` and final `norm` are never read by V1 and are
-not parameters here (the converter keeps them aside, see convert.py).
+not parameters here (the converter keeps them aside, see keymap.py).
 """
 
 from __future__ import annotations

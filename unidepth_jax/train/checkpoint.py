@@ -7,7 +7,8 @@ Orbax writes each step into a temporary directory and renames it when complete, 
 killed run leaves only complete checkpoints behind; a restart resumes from the latest.
 On several hosts every process writes its shards of the state and its own data-iterator
 state (`data/process_<i>-of-<n>.json`); a checkpoint restores onto any mesh and any number
-of processes (see `restore`).
+of processes (see `restore`). The layout constants are the loader's: `unidepth_jax.checkpoints`
+(`load_workdir`) reads a workdir's params back for inference without importing training code.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import jax
 import orbax.checkpoint as ocp
 from etils import epath
 
-CKPT_DIR = "checkpoints"
+from unidepth_jax.checkpoints import CKPT_DIR, STATE_ITEM
 
 
 def make_manager(workdir: str | Path, keep: int, async_save: bool = True) -> ocp.CheckpointManager:
@@ -36,7 +37,7 @@ def make_manager(workdir: str | Path, keep: int, async_save: bool = True) -> ocp
         Path(workdir).absolute() / CKPT_DIR,
         options=options,
         item_handlers={
-            "state": ocp.StandardCheckpointHandler(),
+            STATE_ITEM: ocp.StandardCheckpointHandler(),
             "data": grain.checkpoint.CheckpointHandler(),
         },
     )
@@ -46,7 +47,7 @@ def save(
     mgr: ocp.CheckpointManager, step: int, state: Any, data_iter: Any | None, force: bool = False
 ) -> bool:
     """Save state (+ data iterator state) at `step`; async unless the manager is sync."""
-    args = {"state": ocp.args.StandardSave(state)}
+    args = {STATE_ITEM: ocp.args.StandardSave(state)}
     if data_iter is not None:
         args["data"] = grain.checkpoint.CheckpointSave(data_iter)
     return mgr.save(step, args=ocp.args.Composite(**args), force=force)
@@ -62,7 +63,7 @@ def restore(
     for all: every process's batch k is its block of global batch k (data/pipeline.py).
     """
     step = mgr.latest_step() if step is None else step
-    args = {"state": ocp.args.StandardRestore(abstract_state)}
+    args = {STATE_ITEM: ocp.args.StandardRestore(abstract_state)}
     moved = None
     if data_iter is not None:
         data_dir = epath.Path(mgr.directory) / str(step) / "data"  # local or gs://
@@ -74,7 +75,7 @@ def restore(
     out = mgr.restore(step, args=ocp.args.Composite(**args))
     if moved is not None:
         data_iter.set_state(moved)
-    return out["state"], step
+    return out[STATE_ITEM], step
 
 
 def _data_position(data_dir: epath.Path, data_iter: Any, step: int) -> dict:
@@ -110,29 +111,3 @@ def write_config(workdir: str | Path, config: Any) -> None:
         )
     )
     tmp.replace(p)
-
-
-def load_params(workdir: str | Path, ema: bool = True, step: int | None = None) -> tuple[dict, Any]:
-    """(experiment config dict, params) of the latest training checkpoint in `workdir`."""
-    p = Path(workdir)
-    config = json.loads((p / "config.json").read_text())
-    steps = complete_steps(p)
-    if not steps:
-        raise FileNotFoundError(f"{p / CKPT_DIR} holds no complete checkpoint yet")
-    step = steps[-1] if step is None else step
-    path = p.absolute() / CKPT_DIR / str(step) / "state"
-    with ocp.StandardCheckpointer() as reader:
-        # Onto this process's first device, whatever mesh and hosts wrote it.
-        device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-        target = jax.tree.map(
-            lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=device),
-            reader.metadata(path).item_metadata,
-        )
-        state = reader.restore(path, target)
-    return config, state["ema_params"] if ema else state["params"]
-
-
-def complete_steps(workdir: str | Path) -> list[int]:
-    """Steps with a complete checkpoint (Orbax renames a step dir to `<step>` when done)."""
-    d = Path(workdir) / CKPT_DIR
-    return sorted(int(x.name) for x in d.iterdir() if x.name.isdigit()) if d.is_dir() else []
