@@ -88,3 +88,9 @@ def tiny_c():
 
     cfg, params, _ = checkpoints.load_official(fixture_path("tiny_c"))
     return cfg, params
+
+
+def pytest_collection_modifyitems(config, items):
+    """Start the longest tests first: under `-n 2 --dist worksteal` a 10-minute test collected
+    last (test_multihost sorts late) ran alone at the end while the other worker sat idle."""
+    items.sort(key=lambda item: item.get_closest_marker("longest") is None)

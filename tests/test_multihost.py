@@ -107,6 +107,8 @@ def _assert_same_state(wa, wb, step):
             np.testing.assert_array_equal(x, y, err_msg=f"step {step}")
 
 
+@pytest.mark.slow
+@pytest.mark.longest
 def test_two_hosts_train_restore_kill_and_preempt(tmp_path, env):
     t0 = time.time()
     timings = {}
