@@ -9,7 +9,9 @@
 appends the (dataset, sample index) of every sample it reads to `--record`.
 `convert` (one process): restore SRC's checkpoint `--step` exactly as the trainer does (onto
 this process's mesh), write its params to `--dump` (npz), and save it as DST's checkpoint.
-8 CPU devices in all, split evenly over the processes.
+4 CPU devices in all, split evenly over the processes: 2 per host keeps a host's local
+batch split over more than one local device, as on a real pod, while the cross-process
+collectives (Gloo, one rank per device) stay few; with 8 devices a step took ~20 s.
 """
 
 import argparse
@@ -18,7 +20,7 @@ import os
 import sys
 from pathlib import Path
 
-TOTAL_DEVICES = 8
+TOTAL_DEVICES = 4
 TOTAL_STEPS = 12
 
 
@@ -49,9 +51,10 @@ def experiment(args: argparse.Namespace):
             coordinator_address=args.coordinator,
             num_processes=args.num_processes,
             process_id=args.process_id,
-            # A dead peer makes the others abort after this; short, but long enough for a
-            # process starved of CPU by a busy machine to keep beating.
-            heartbeat_timeout_s=60,
+            # Long: on a 2-core CI machine, two processes compiling the train step beside
+            # another test starved the coordination service for over a minute and it declared
+            # both hosts dead (60 s). Nothing here waits for a timeout: the test kills peers.
+            heartbeat_timeout_s=600,
         )
     return c
 

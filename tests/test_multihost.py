@@ -1,12 +1,12 @@
-"""Multi-host training for real: 2 processes on 127.0.0.1 (jax.distributed, 4 CPU devices
-each, one global 8-device mesh) train the tiny config, and survive faults.
+"""Multi-host training for real: 2 processes on 127.0.0.1 (jax.distributed, 2 CPU devices
+each, one global 4-device mesh) train the tiny config, and survive faults.
 
 One test, in phases that build on each other (each phase is a set of real processes running
 tests/_multihost_worker.py through `train_and_evaluate`):
 
 A. 2 processes train 12 steps from scratch, checkpointing every step: the reference. Each
    process reads its own Grain shard; together they read each global batch exactly once.
-B. 1 process (8 devices) restores A's step-4 checkpoint (written by 2 processes): the same
+B. 1 process (4 devices) restores A's step-4 checkpoint (written by 2 processes): the same
    params, bitwise; it saves it again as a single-process checkpoint.
 C. 2 processes resume from B's single-process checkpoint (checkpointing every 2 steps); one
    is killed with kill -9 after a few steps (then the other).
@@ -145,7 +145,7 @@ def test_two_hosts_train_restore_kill_and_preempt(tmp_path, env):
             assert len({tuple(x) for x in epoch}) == 16, epoch
             epoch = []
 
-    # --- B: the 2-host checkpoint restores on 1 host (8 devices); saved back from there ---
+    # --- B: the 2-host checkpoint restores on 1 host (4 devices); saved back from there ---
     t = time.time()
     w1 = tmp_path / "W1"
     dump = tmp_path / "restored.npz"
@@ -176,7 +176,7 @@ def test_two_hosts_train_restore_kill_and_preempt(tmp_path, env):
     assert all(p.poll() is None for p in procs), _tail(tmp_path, "C")
     os.kill(procs[1].pid, signal.SIGKILL)
     procs[1].wait()
-    # Its peer would abort by itself after distributed.heartbeat_timeout_s (60 s here, sized
+    # Its peer would abort by itself after distributed.heartbeat_timeout_s (600 s here, sized
     # for a busy CI machine); kill it too rather than wait: the restart is what is tested.
     os.kill(procs[0].pid, signal.SIGKILL)
     procs[0].wait()
