@@ -1,7 +1,7 @@
 """Where a forward pass spends its time on this CPU: XLA op time grouped by Flax module.
 
     python benchmarks/profile_cpu.py                  # vit_l at 462x616, fp32
-    python benchmarks/profile_cpu.py --config vit_s --depth 4 --matmul bfloat16
+    python benchmarks/profile_cpu.py --config vit_s --depth 4 --matmul bfloat16 --ops 20
 
 Runs one traced forward of `UniDepthNet` (after a warm-up) under `jax.profiler.trace`, reads
 the XLA:CPU op events back with `jax.profiler.ProfileData`, maps every executed op to the
@@ -36,6 +36,7 @@ import numpy as np  # noqa: E402
 from _common import random_params  # noqa: E402
 
 from unidepth_jax.config import ModelConfig, load_experiment  # noqa: E402
+from unidepth_jax.inference import cast_bf16_operands  # noqa: E402
 from unidepth_jax.models.unidepth import UniDepthNet  # noqa: E402
 
 _FORWARD = re.compile(r"^.*?UniDepthNet/")
@@ -79,11 +80,13 @@ def main() -> None:
     ap.add_argument("--depth", type=int, default=3, help="module path components to group by")
     ap.add_argument("--matmul", default="float32", choices=("float32", "bfloat16"))
     ap.add_argument("--top", type=int, default=25)
+    ap.add_argument("--ops", type=int, default=0, help="also list the N costliest single ops")
     args = ap.parse_args()
 
     model = load_experiment(args.config).model
     cfg = ModelConfig.from_dict(dict(model) | {"matmul_dtype": args.matmul})
-    params = random_params(cfg)
+    # As UniDepthV1 holds them: in bf16 mode the bf16-only weights are stored in bf16.
+    params = cast_bf16_operands(cfg, random_params(cfg))
     x = jnp.asarray(np.random.default_rng(0).standard_normal((1, *cfg.image_shape, 3), np.float32))
     compiled = (
         jax.jit(lambda p, im: UniDepthNet(cfg).apply({"params": p}, im)).lower(params, x).compile()
@@ -100,6 +103,9 @@ def main() -> None:
         data = jax.profiler.ProfileData.from_file(str(trace))
 
     per_module: collections.Counter[str] = collections.Counter()
+    # Per op kind inside a module (e.g. ".../mlp/fc1/convert_element_type :: wrapped_convert"):
+    # finds work such as weight conversions that a module total hides.
+    per_op: collections.Counter[str] = collections.Counter()
     unmapped = 0.0
     for plane in data.planes:
         for line in plane.lines:
@@ -108,6 +114,8 @@ def main() -> None:
             for ev in line.events:
                 if ev.name in names:
                     per_module[module_of(names[ev.name], args.depth)] += ev.duration_ns / 1e9
+                    op = f"{module_of(names[ev.name], 99)} :: {ev.name.split('.')[0]}"
+                    per_op[op] += ev.duration_ns / 1e9
                 elif not ev.name.startswith(("ThunkExecutor", "SlinkyThreadPool")):
                     unmapped += ev.duration_ns / 1e9
     total = sum(per_module.values()) + unmapped
@@ -123,6 +131,11 @@ def main() -> None:
         f"{'(ops without module metadata: copies, loop control)':58s} {unmapped:7.3f} "
         f"{100 * unmapped / total:5.1f}%"
     )
+
+    if args.ops:
+        print(f"\ncostliest ops (module/op :: XLA kernel), of {total:.2f} s:")
+        for name, sec in per_op.most_common(args.ops):
+            print(f"{sec:7.3f}  {name}")
 
     if cfg.encoder.kind == "vit":
         e = cfg.encoder

@@ -7,6 +7,7 @@ registry through pip's own cache) from nothing to the artifact's requirements.tx
 `run_exported.py` at each step and compares the final outputs with `model.infer`.
 """
 
+import dataclasses
 import importlib.metadata
 import json
 import os
@@ -239,3 +240,15 @@ def test_export_cli_usage_errors(tmp_path, capsys):
     args = ["export", "--ckpt", ck, "--shape", "5,9", "--platforms", "cpu,gpu", str(tmp_path)]
     assert cli.main(args) == 2
     assert "'gpu' is cuda or rocm" in capsys.readouterr().err
+
+
+def test_bf16_mode_artifact_equal_to_infer(model, tmp_path):
+    """A bf16-mode model stores bf16 weights; .npz has no bf16, the artifact round-trips them."""
+    low = UniDepthV1(dataclasses.replace(model.config, matmul_dtype="bfloat16"), model.params)
+    art = export_model(low, tmp_path / "bf16", (50, 90), batch=1)
+    specs = json.loads((art / "manifest.json").read_text())["params"]
+    assert "bfloat16" in {s["dtype"] for s in specs}
+    rgb = np.random.default_rng(1).integers(0, 256, (1, 50, 90, 3), dtype=np.uint8)
+    got, want = export_runtime.load(art)(rgb), low.infer(rgb)
+    for name in want:
+        assert rel_err(np.asarray(got[name]), want[name]) < 1e-6, name

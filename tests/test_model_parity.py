@@ -142,3 +142,34 @@ def test_bfloat16_matmul_mode_is_close_and_distinct(tiny_a):
     err = rel_err(out["depth"], z["depth"][:, 0])
     print(f"\nbfloat16 matmuls: depth max rel err {err:.1e} (float32: ~3e-6)")
     assert 1e-4 < err < 5e-2  # really low precision, still the same model
+
+
+def test_bfloat16_mode_stores_bf16_operands_once(tiny_a):
+    """In bf16 mode UniDepthV1 keeps the weights it only reads as bf16 operands in bf16: the
+    outputs are bit for bit those of float32 weights converted on every call."""
+    from unidepth_jax.inference import build_infer_fn
+
+    cfg, params = tiny_a
+    low = dataclasses.replace(cfg, matmul_dtype="bfloat16")
+    model = UniDepthV1(low, params)
+    dtypes = {
+        jax.tree_util.keystr(p): v.dtype
+        for p, v in jax.tree_util.tree_flatten_with_path(model.params)[0]
+    }
+    bf16 = {k for k, d in dtypes.items() if d == jnp.bfloat16}
+    # The encoder's and decoder's matmul kernels (and the biases of layers with bf16 outputs)
+    # are stored in bf16; what the network reads in float32 (the CPU path's depthwise kernels,
+    # norms, embeddings) stays float32.
+    assert any("['attn']['qkv']['kernel']" in k for k in bf16)
+    assert any("['depth_layer']" in k and k.endswith("['kernel']") for k in bf16)
+    f32_only = ("dwconv", "norm", "pos_embed", "cls_token")
+    assert not any(n in k for k in bf16 for n in f32_only), bf16
+    assert all(d == jnp.float32 for d in dtypes.values() if d != jnp.bfloat16)
+    rgb = np.moveaxis(load_npz("tiny_a", "infer_noK.npz")["rgb"], 0, -1)[None]  # CHW -> BHWC
+    K = load_npz("tiny_a", "infer_K_fixed.npz")["K"]
+    fn = build_infer_fn(low)
+    K = np.broadcast_to(K, (1, 3, 3))  # the path with given rays: the camera head runs too
+    got = model.infer(rgb, K)
+    for name, v in fn(params, jnp.asarray(rgb), jnp.asarray(K)).items():
+        np.testing.assert_array_equal(got[name], np.asarray(v), err_msg=name)
+    assert UniDepthV1(cfg, params).params is params  # float32 mode: untouched

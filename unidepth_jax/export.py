@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from unidepth_jax import export_runtime
@@ -104,7 +105,10 @@ def export_model(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "exported.bin").write_bytes(exported.serialize())
-    np.savez(out / "params.npz", **{f"p{i:04d}": v for i, v in enumerate(flat)})
+    # .npz has no bfloat16 (numpy reads it back as raw void bytes): store its bits as uint16;
+    # the loader views them back by the manifest's dtype.
+    stored = [v.view(np.uint16) if v.dtype == jnp.bfloat16 else v for v in flat]
+    np.savez(out / "params.npz", **{f"p{i:04d}": v for i, v in enumerate(stored)})
     reqs = runtime_requirements()
     out_avals = jax.tree_util.tree_unflatten(exported.out_tree, exported.out_avals)
     manifest = {

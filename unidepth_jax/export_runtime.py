@@ -143,6 +143,8 @@ class ExportedModel:
             arrays = []
             for i, spec in enumerate(specs):
                 a = z[f"p{i:04d}"]
+                if spec["dtype"] == "bfloat16" and a.dtype == np.uint16:
+                    a = a.view(jnp.bfloat16)  # stored as its bits (see export.export_model)
                 if list(a.shape) != spec["shape"] or str(a.dtype) != spec["dtype"]:
                     raise ArtifactError(
                         f"param p{i:04d} ({spec['name']}): file has {a.shape} {a.dtype}, the "

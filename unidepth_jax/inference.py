@@ -142,6 +142,61 @@ def build_infer_fn(cfg: ModelConfig):
     return jax.jit(functools.partial(infer_core, cfg=cfg), compiler_options=options)
 
 
+def _bf16_only_leaves(cfg: ModelConfig, params: Any) -> tuple[bool, ...]:
+    """Per params leaf (tree order): whether the network reads it only as a bf16 operand.
+
+    Found from the traced network, not from names: a leaf qualifies when every use of it in
+    the forward's jaxpr (with and without given rays) is a convert to bfloat16. The depthwise
+    kernels of the CPU "shifts" path, LayerNorm scales and biases are read in float32.
+    """
+    from jax.extend import core as jcore
+
+    net = UniDepthNet(cfg)
+    abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), params)
+    n = len(jax.tree.leaves(abstract))
+    image = jax.ShapeDtypeStruct((1, *cfg.image_shape, 3), jnp.float32)
+    rays = jax.ShapeDtypeStruct((1, *cfg.image_shape, 3), jnp.float32)
+    only_bf16 = [True] * n
+    for with_rays in (False, True):
+
+        def forward(p, x, r, with_rays=with_rays):
+            return net.apply({"params": p}, x, rays=r if with_rays else None)
+
+        jaxpr = jax.make_jaxpr(forward)(abstract, image, rays).jaxpr
+        index = {v: i for i, v in enumerate(jaxpr.invars[:n])}
+        used = [False] * n
+        for eqn in jaxpr.eqns:
+            for v in eqn.invars:
+                i = index.get(v) if isinstance(v, jcore.Var) else None
+                if i is None:
+                    continue
+                used[i] = True
+                cast = eqn.primitive.name == "convert_element_type"
+                if not (cast and eqn.params["new_dtype"] == jnp.bfloat16):
+                    only_bf16[i] = False
+        for v in jaxpr.outvars:
+            if isinstance(v, jcore.Var) and v in index:
+                only_bf16[index[v]] = False
+        only_bf16 = [o and u for o, u in zip(only_bf16, used, strict=True)]
+    return tuple(only_bf16)
+
+
+def cast_bf16_operands(cfg: ModelConfig, params: Any) -> Any:
+    """`params` with the leaves that `matmul_dtype="bfloat16"` only reads as bf16 stored in bf16.
+
+    Outputs are bit for bit those of the float32 params (rounding to bf16 once or at every
+    call gives the same values), but the forward no longer converts the weights on every call:
+    ViT-L at 462x616 on a 2-core CPU, 11.4 -> 8.9 s per image. Identity in float32 mode.
+    """
+    if cfg.matmul_dtype != "bfloat16":
+        return params
+    leaves, treedef = jax.tree.flatten(params)
+    cast = _bf16_only_leaves(cfg, params)
+    return jax.tree.unflatten(
+        treedef, [x.astype(jnp.bfloat16) if c else x for x, c in zip(leaves, cast, strict=True)]
+    )
+
+
 def check_image(rgb: Any) -> np.ndarray:
     """Validate an HWC / BHWC image batch on the host and return it as (B, H, W, 3).
 
@@ -186,8 +241,10 @@ class UniDepthV1:
     """UniDepth V1 with parameters: `UniDepthV1.from_pretrained(path).infer(rgb, K=None)`."""
 
     def __init__(self, config: ModelConfig, params: Any):
+        # In bf16 mode the weights only ever read as bf16 operands are kept in bf16 (the same
+        # outputs, no per-call conversion, half their memory): see `cast_bf16_operands`.
         self.config = config
-        self.params = params
+        self.params = cast_bf16_operands(config, params)
 
     @classmethod
     def from_pretrained(
