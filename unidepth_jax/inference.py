@@ -147,7 +147,8 @@ def _bf16_only_leaves(cfg: ModelConfig, params: Any) -> tuple[bool, ...]:
 
     Found from the traced network, not from names: a leaf qualifies when every use of it in
     the forward's jaxpr (with and without given rays) is a convert to bfloat16. The depthwise
-    kernels of the CPU "shifts" path, LayerNorm scales and biases are read in float32.
+    kernels of the CPU "shifts" path, LayerNorms, embeddings and the biases of layers with
+    float32 outputs are read in float32 and stay so.
     """
     from jax.extend import core as jcore
 
