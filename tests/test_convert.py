@@ -116,6 +116,24 @@ def test_vit_l_state_dict_counts():
     assert keymap.check_state_dict(sd, repo_config("convnext_l")) == ["pixel_encoder.mask_token"]
 
 
+@pytest.mark.parametrize("dtype", [np.float32, ml_dtypes.bfloat16, np.int64])
+def test_contiguous_copies_transposed_kernels_exactly(dtype):
+    """The banded copy of a transposed kernel equals numpy's, at sizes that are not a
+    multiple of the band, and leaves other layouts to numpy."""
+    rng = np.random.default_rng(0)
+    for shape in [(300, 130), (129, 1), (1, 257), (128, 256)]:
+        base = rng.standard_normal(shape).astype(dtype)
+        for view in (base.T, base, base[:, ::2], base[None]):
+            out = keymap.contiguous(view, block=64)
+            assert out.flags.c_contiguous and out.dtype == view.dtype
+            np.testing.assert_array_equal(out, view)
+    # Flax kernels made from official Linear weights (out, in) are (in, out), contiguous.
+    w = rng.standard_normal((96, 40)).astype(np.float32)
+    got = keymap._convert_one(w, "kernel", np.dtype(np.float32))
+    assert got.flags.c_contiguous
+    np.testing.assert_array_equal(got, w.T)
+
+
 # ---- strictness: named, grouped errors ----
 
 

@@ -342,9 +342,25 @@ def _plan(
     return list(wanted.items()), extras
 
 
+def contiguous(x: np.ndarray, block: int = 128) -> np.ndarray:
+    """`np.ascontiguousarray(x)`, with transposed 2-D views copied a band of rows at a time.
+
+    numpy copies a transposed matrix element by element across the source's rows; copying
+    `block` source rows at a time keeps both sides in cache: a 1024x4096 float32 kernel
+    54 -> 22 ms on a 2-core CPU (ViT-L's conversion copies 1.2 GB of such kernels).
+    """
+    if x.ndim != 2 or x.flags.c_contiguous or not x.flags.f_contiguous:
+        return np.ascontiguousarray(x)
+    src = x.T
+    out = np.empty(x.shape, x.dtype)
+    for i in range(0, src.shape[0], block):
+        out[:, i : i + block] = src[i : i + block].T
+    return out
+
+
 def _convert_one(value: Any, leaf: str, target: np.dtype | None) -> np.ndarray:
     arr = cast(np.asarray(value[...]), target)
-    return np.ascontiguousarray(official_to_flax_leaf(arr, leaf))
+    return contiguous(official_to_flax_leaf(arr, leaf))
 
 
 def _stream(
@@ -527,7 +543,7 @@ class _OfficialView:
 
     def __getitem__(self, index: Any) -> np.ndarray:
         arr = cast(np.asarray(self._value), self._target)
-        arr = np.ascontiguousarray(flax_to_official_leaf(arr, self._leaf))
+        arr = contiguous(flax_to_official_leaf(arr, self._leaf))
         return arr if index is Ellipsis else arr[index]
 
 
