@@ -3,6 +3,7 @@
     python benchmarks/train_step.py --config configs/vit_s.py --shape 462,616 --per-device 2
     python benchmarks/train_step.py --config configs/vit_l.py --devices 8 --fsdp 8 \\
         --per-device 1 --remat none,attention,blocks --no-run      # memory only, forced CPUs
+    python benchmarks/train_step.py --config configs/vit_l.py --remat blocks --scan 0,1 --no-run
 
 `--devices N` forces N host-platform CPU devices (set before jax starts), so the per-device
 memory of a data x FSDP mesh can be read on one machine; `--no-run` only compiles (abstract
@@ -33,6 +34,9 @@ def parse() -> argparse.Namespace:
     ap.add_argument("--devices", type=int, default=0, help="force N CPU devices (0: as is)")
     ap.add_argument("--fsdp", type=int, default=1, help="FSDP axis size (rest is data)")
     ap.add_argument("--remat", default="none", help="comma-separated remat policies to compare")
+    ap.add_argument(
+        "--scan", default="0", help="comma-separated scan_blocks settings to compare: 0,1"
+    )
     ap.add_argument("--accum", type=int, default=None, help="gradient accumulation override")
     ap.add_argument("--compute-dtype", default=None, help="float32 | bfloat16 (default: config)")
     ap.add_argument("--steps", type=int, default=3)
@@ -42,7 +46,7 @@ def parse() -> argparse.Namespace:
 
 
 def main() -> None:
-    """Compile (and run) the step for each remat policy and print one line each."""
+    """Compile (and run) the step for each remat policy (x scan setting), one line each."""
     a = parse()
     if a.devices:
         flags = os.environ.get("XLA_FLAGS", "")
@@ -63,9 +67,10 @@ def main() -> None:
         f"{a.config} {hw[0]}x{hw[1]}: {n_dev} x {jax.devices()[0].device_kind}, mesh data="
         f"{n_dev // a.fsdp} x fsdp={a.fsdp}, {a.per_device} images/device ({images} per step)"
     )
-    for remat in a.remat.split(","):
+    for remat, scan in [(r, s) for r in a.remat.split(",") for s in a.scan.split(",")]:
         config = load_experiment(a.config)
         config.model["remat"] = remat
+        config.model["scan_blocks"] = scan == "1"
         if a.accum is not None:
             config.grad_accum_steps = a.accum
         if a.compute_dtype:
@@ -77,7 +82,7 @@ def main() -> None:
         compiled = step_fn.lower(abstract_state, memory.abstract_batch(images, hw)).compile()
         compile_s = time.perf_counter() - t0
         mem = memory.step_memory(compiled)
-        line = f"remat={remat:17s} compile {compile_s:6.1f} s | {mem.describe()}"
+        line = f"remat={remat:17s} scan={scan} compile {compile_s:6.1f} s | {mem.describe()}"
         if not a.no_run:
             from unidepth_jax.config import ModelConfig
 

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import PARITY_TOL, fixture_path, load_npz, nhwc, rel_err
+from jax.extend import core as jcore
 from safetensors.numpy import load_file
 
 from unidepth_jax import geometry, keymap
@@ -19,6 +20,8 @@ FORCED = {
     "gpu": dict(kernels="gpu"),
     "tpu": dict(kernels="tpu"),
     "cpu_head_loop": dict(policy=layers.Policy(head_loop_min_logits=0)),
+    # The ViT blocks as one lax.scan over the stacked blocks_i params.
+    "scan_blocks": dict(scan_blocks=True),
 }
 
 
@@ -92,6 +95,19 @@ def test_banded_resampling_equals_dense(n_in, n_out, kind):
     np.testing.assert_allclose(banded, dense, rtol=1e-5, atol=1e-6)
 
 
+def _has_block_scan(jaxpr, depth: int) -> bool:
+    """Whether a jaxpr holds a scan over `depth` steps with a carry (the head loop's lax.map
+    carries nothing)."""
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "scan" and eqn.params["length"] == depth:
+            if eqn.params["num_carry"] > 0:
+                return True
+        for sub in jcore.jaxprs_in_params(eqn.params):
+            if _has_block_scan(sub, depth):
+                return True
+    return False
+
+
 @pytest.fixture(scope="module")
 def grad_case():
     z = load_npz("tiny_a", "grads_b2_56x70.npz")
@@ -99,11 +115,14 @@ def grad_case():
     return z, ref
 
 
-@pytest.mark.parametrize("remat", ["attention", "blocks"])
-def test_remat_keeps_official_gradients(tiny_a, grad_case, remat):
-    """Rematerialisation changes memory, never the gradients (the official dS/dparam)."""
+@pytest.mark.parametrize(
+    "remat,scan", [("attention", False), ("blocks", False), ("none", True), ("blocks", True)]
+)
+def test_remat_keeps_official_gradients(tiny_a, grad_case, remat, scan):
+    """Rematerialisation and scanned blocks change memory and compile time, never the
+    gradients (the official dS/dparam)."""
     cfg, params = tiny_a
-    cfg = dataclasses.replace(cfg, remat=remat)
+    cfg = dataclasses.replace(cfg, remat=remat, scan_blocks=scan)
     z, ref = grad_case
     x = jnp.asarray(nhwc(z["image"]))
     # Head loop forced so the attention remat wraps the CPU kernel, not only XLA's form.
@@ -119,12 +138,15 @@ def test_remat_keeps_official_gradients(tiny_a, grad_case, remat):
 
     text = str(jax.make_jaxpr(jax.grad(S))(params))
     # Rematerialised regions show up as checkpoint (remat) equations in the jaxpr.
-    assert text.count("checkpoint[") + text.count("remat") > 0, f"remat={remat} did nothing"
+    if remat != "none":
+        assert text.count("checkpoint[") + text.count("remat") > 0, f"remat={remat} did nothing"
+    depth = cfg.encoder.depth
+    assert _has_block_scan(jax.make_jaxpr(S)(params).jaxpr, depth) == scan, f"scan={scan}"
     grads = jax.device_get(jax.jit(jax.grad(S))(params))
     ours = keymap.params_to_state_dict(grads)
     errs = {k: rel_err(ours[k], g) for k, g in ref.items() if np.any(g)}
     worst = max(errs, key=errs.get)
-    print(f"\nremat={remat}: worst gradient {worst} {errs[worst]:.1e}")
+    print(f"\nremat={remat} scan={scan}: worst gradient {worst} {errs[worst]:.1e}")
     assert errs[worst] < 1e-4
 
 

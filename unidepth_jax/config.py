@@ -100,6 +100,10 @@ class ModelConfig:
     # Rematerialisation in the backward pass (training memory): "none", "attention",
     # "blocks_save_dots" or "blocks" (see layers.REMAT_CHOICES). Inference is unaffected.
     remat: str = "none"
+    # Run the ViT encoder's identical blocks as one lax.scan: XLA compiles one block body
+    # instead of `depth` copies (ViT-L's cold compile), same parameters (blocks_i), same
+    # function. A ConvNeXt encoder ignores it.
+    scan_blocks: bool = False
     # Official detaches on the camera path: class tokens into the camera head and rays into
     # the depth head (docs/official_behaviour.md §1.3). False = the "no stop-gradient" ablation.
     camera_stop_gradient: bool = True

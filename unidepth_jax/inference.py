@@ -152,7 +152,9 @@ def _bf16_only_leaves(cfg: ModelConfig, params: Any) -> tuple[bool, ...]:
     """
     from jax.extend import core as jcore
 
-    net = UniDepthNet(cfg)
+    # The unrolled trace reads each block's leaves directly (the scanned one stacks them
+    # first); both compute the same function, so the leaf set holds for both.
+    net = UniDepthNet(dataclasses.replace(cfg, scan_blocks=False))
     abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), params)
     n = len(jax.tree.leaves(abstract))
     image = jax.ShapeDtypeStruct((1, *cfg.image_shape, 3), jnp.float32)

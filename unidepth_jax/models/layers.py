@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from collections.abc import Callable
 from typing import Any
 
 import flax.linen as nn
@@ -43,6 +44,7 @@ KERNEL_CHOICES = ("auto", *KERNEL_FAMILIES)
 # "blocks_save_dots" stores only the non-batched matmul outputs of each block, "blocks"
 # stores only block inputs (encoder blocks, decoder attention blocks, upsampler blocks).
 REMAT_CHOICES = ("none", "attention", "blocks_save_dots", "blocks")
+_SAVE_DOTS = jax.checkpoint_policies.dots_with_no_batch_dims_saveable
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +64,8 @@ class Policy:
     depthwise: str = "shifts"
     resample: str = "banded"
     remat: str = "none"
+    # Run the ViT's identical blocks as one lax.scan (one compiled body, same parameters).
+    scan_blocks: bool = False
 
     @property
     def low_precision(self) -> bool:
@@ -115,8 +119,16 @@ class Policy:
         if self.remat == "blocks":
             return nn.remat(cls)
         if self.remat == "blocks_save_dots":
-            return nn.remat(cls, policy=jax.checkpoint_policies.dots_with_no_batch_dims_saveable)
+            return nn.remat(cls, policy=_SAVE_DOTS)
         return cls
+
+    def remat_fn(self, fn: Callable) -> Callable:
+        """`fn` under jax.checkpoint when the remat policy rematerialises whole blocks."""
+        if self.remat == "blocks":
+            return jax.checkpoint(fn)
+        if self.remat == "blocks_save_dots":
+            return jax.checkpoint(fn, policy=_SAVE_DOTS)
+        return fn
 
 
 def policy_for(cfg: Any, backend: str | None = None) -> Policy:
@@ -131,7 +143,9 @@ def policy_for(cfg: Any, backend: str | None = None) -> Policy:
     kinds = dict(KERNEL_FAMILIES[family])
     if kinds["attention"] == "cudnn" and cfg.matmul_dtype != "bfloat16":
         kinds["attention"] = "xla"  # cuDNN's flash attention has no float32 kernel
-    return Policy(matmul_dtype=cfg.matmul_dtype, remat=cfg.remat, **kinds)
+    return Policy(
+        matmul_dtype=cfg.matmul_dtype, remat=cfg.remat, scan_blocks=cfg.scan_blocks, **kinds
+    )
 
 
 def _bf16_dot_general(lhs, rhs, dims, precision=None, preferred_element_type=None):

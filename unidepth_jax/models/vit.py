@@ -117,10 +117,33 @@ class DinoViT(nn.Module):
         pos = self.param("pos_embed", _init, (1, 1 + m * m, cfg.embed_dim))
         tokens = jnp.concatenate([jnp.broadcast_to(cls, (b, 1, cfg.embed_dim)), tokens], axis=1)
         tokens = tokens + interpolate_pos_embed(pos, h, w, cfg.interpolate_offset, policy.banded)
-        feats, cls_tokens = [], []
-        block = policy.remat_module(Block)
-        for i in range(cfg.depth):
-            tokens = block(cfg.num_heads, cfg.mlp_ratio, policy, name=f"blocks_{i}")(tokens)
-            cls_tokens.append(tokens[:, 0])
-            feats.append(tokens[:, 1:].reshape(b, h, w, cfg.embed_dim))
-        return feats, cls_tokens
+        if policy.scan_blocks and cfg.depth > 1 and not self.is_initializing():
+            outs = self._scanned_blocks(tokens)
+        else:
+            outs = []
+            block = policy.remat_module(Block)
+            for i in range(cfg.depth):
+                tokens = block(cfg.num_heads, cfg.mlp_ratio, policy, name=f"blocks_{i}")(tokens)
+                outs.append(tokens)
+        feats = [t[:, 1:].reshape(b, h, w, cfg.embed_dim) for t in outs]
+        return feats, [t[:, 0] for t in outs]
+
+    def _scanned_blocks(self, tokens: jax.Array) -> list[jax.Array]:
+        """Every block's output tokens, the blocks run as one lax.scan over stacked params.
+
+        The parameters stay `blocks_{i}` (the official layout the converter and the optimiser
+        groups use); they are stacked inside the trace, which costs one copy of the encoder
+        weights per call but lets XLA compile one block body instead of `depth`.
+        """
+        cfg, policy = self.cfg, self.policy
+        params = self.variables["params"]
+        per_block = [params[f"blocks_{i}"] for i in range(cfg.depth)]
+        stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *per_block)
+        block = Block(cfg.num_heads, cfg.mlp_ratio, policy, parent=None)
+
+        def body(x: jax.Array, p: dict) -> tuple[jax.Array, jax.Array]:
+            y = block.apply({"params": p}, x)
+            return y, y
+
+        _, ys = jax.lax.scan(policy.remat_fn(body), tokens, stacked)
+        return [ys[i] for i in range(cfg.depth)]
