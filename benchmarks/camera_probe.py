@@ -2,6 +2,8 @@
 
     python benchmarks/camera_probe.py --ckpt runs/tiny                 # a trained run
     python benchmarks/camera_probe.py --overfit --lr 1e-4,1e-3         # capacity / stability
+    python benchmarks/camera_probe.py --stream --train head,all --steps 1500  # generalisation
+    python benchmarks/camera_probe.py --ridge 1024                     # is the cue linear?
 
 `--ckpt`: on the config's held-out scenes, the correlation of predicted and GT log focal
 length, their spreads (a head that predicts one camera for every image has spread ~0) and
@@ -11,6 +13,20 @@ the mean ARel_C against the best constant camera (evaluate.py's ARel_C0).
 alone, Adam on every parameter from a fresh init, for each learning rate: the loss and the
 spread of the predicted focal lengths every 50 steps. If the network can fit per-image cameras
 the loss falls to the 0.01 floor (sqrt of the loss's 1e-4) and the spread matches the GT's.
+
+`--stream`: the camera loss alone on the training stream (a fresh batch every step), Adam
+from a fresh init on `--train` = `all` parameters or only the `head` (the decoder's camera
+layer and the adapters that feed it; the encoder stays at its random init). Every
+`--eval-every` steps: held-out corr(log f), ARel_C and ARel_C0. `--loss logf` fits the log
+focal lengths directly (squared error of the head's raw outputs) instead of the ray loss.
+A head on frozen random features that generalises while the whole network does not points at
+the encoder's training, not at the cue.
+
+`--ridge N`: ridge regression (lambda picked on a fifth of the training views) from the camera
+head's inputs at init (the adapted level features and class tokens, flattened) on N augmented
+training views to log f on 256 augmented views of the held-out scenes: how much of the cue a
+linear read-out of the untrained features holds; then the same from the features' means over
+tokens (what an attention pooling with uniform weights, as at init, passes on).
 """
 
 from __future__ import annotations
@@ -81,6 +97,156 @@ def overfit(config: object, lrs: list[float], steps: int, batch: int, crop: str)
                       f"pred log-f std {float(jnp.log(f).std()):.3f}")  # fmt: skip
 
 
+def _held_out(cfg: ModelConfig, config: object, params: dict, limit: int) -> str:
+    """corr(log f), ARel_C and ARel_C0 over the held-out scenes, as one line."""
+    from unidepth_jax.inference import build_infer_fn
+
+    infer = build_infer_fn(cfg)
+    gt_K, pred_K, hw = [], [], []
+    for src in pipeline.make_eval_sources(config.data).values():
+        for b in pipeline.eval_batches(src, batch_size=16, limit=min(limit, len(src))):
+            gt_K.append(np.asarray(b["K"]))
+            pred_K.append(np.asarray(infer(params, jnp.asarray(b["rgb"]), None)["intrinsics_pred"]))
+            hw += [b["depth"].shape[1:3]] * len(b["K"])
+    K, P = np.concatenate(gt_K), np.concatenate(pred_K)
+    lg, lp = np.log(K[:, 0, 0]), np.log(P[:, 0, 0])
+    corr = float(np.corrcoef(lg, lp)[0, 1]) if lp.std() > 0 else float("nan")
+    arel = float(np.mean(M.camera_metrics(K, P)["ARel_C"]))
+    const = float(np.mean(M.camera_metrics(K, M.best_constant_camera(K, hw))["ARel_C"]))
+    return (
+        f"held-out corr(log f) {corr:6.3f}, pred std {lp.std():.3f}, "
+        f"ARel_C {arel:.4f} (ARel_C0 {const:.4f})"
+    )
+
+
+def stream(
+    config: object, lr: float, steps: int, train: list[str], every: int, limit: int, loss: str
+) -> None:
+    """Fit the camera loss on the training stream; print held-out camera metrics."""
+    for which in train:
+        _stream_one(config, which, lr, steps, every, limit, loss)
+
+
+def _stream_one(
+    config: object, which: str, lr: float, steps: int, every: int, limit: int, loss: str
+) -> None:
+    cfg = ModelConfig.from_dict(config.model)
+    net = UniDepthNet(cfg)
+    head = ("camera_layer", "token_adapter", "input_adapter", "level_embed")
+    it = pipeline.make_train_iterator(config.data)
+    b = next(it)
+    params = net.init(jax.random.PRNGKey(0), jnp.asarray(b["image"][:1]))["params"]
+
+    def label(path, _):
+        names = [str(getattr(k, "key", "")) for k in path]
+        return "train" if which == "all" or any(n.startswith(head) for n in names) else "freeze"
+
+    labels = jax.tree_util.tree_map_with_path(label, params)
+    opt = optax.multi_transform({"train": optax.adam(lr), "freeze": optax.set_to_zero()}, labels)
+    state = opt.init(params)
+
+    def loss_fn(p, x, K):
+        out = net.apply({"params": p}, x)
+        if loss == "logf":  # the focal lengths' log directly, in the head's own units
+            half = max(x.shape[1:3]) / 2
+            target = jnp.log(jnp.stack([K[:, 0, 0], K[:, 1, 1]], -1) / half)
+            return jnp.mean((out["camera_raw"][:, :2] - target) ** 2)
+        gt_rays, _ = geometry.generate_rays(K, x.shape[1:3])
+        return losses.camera_loss(out["rays"], gt_rays).mean()
+
+    @jax.jit
+    def step(p, s, x, K):
+        value, g = jax.value_and_grad(loss_fn)(p, x, K)
+        u, s = opt.update(g, s, p)
+        return optax.apply_updates(p, u), s, value
+
+    run = []
+    for i in range(steps + 1):
+        if i % every == 0:
+            tail = f", train loss {np.mean(run):.4f}" if run else ""
+            line = _held_out(cfg, config, params, limit)
+            print(f"{which} lr {lr:g} step {i:5d}: {line}{tail}", flush=True)
+            run = []
+        if i == steps:
+            break
+        params, state, value = step(params, state, jnp.asarray(b["image"]), jnp.asarray(b["K"]))
+        run.append(float(value))
+        b = next(it)
+
+
+def _views(config: object, split: str, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """`n` augmented training-pipeline views (network frame) of the train or val scenes."""
+    import copy
+
+    c = copy.deepcopy(config.data)
+    if split == "val":
+        c.datasets = [dict(e, num_samples=max(n, 64)) for e in c.eval_datasets]
+        c.seed = c.seed + 1
+    it = pipeline.make_train_iterator(c)
+    xs, ks = [], []
+    while sum(len(x) for x in xs) < n:
+        b = next(it)
+        xs.append(np.asarray(b["image"]))
+        ks.append(np.asarray(b["K"]))
+    return np.concatenate(xs)[:n], np.concatenate(ks)[:n]
+
+
+def ridge(config: object, n_train: int, n_val: int, pooled: bool = False) -> None:
+    """Ridge regression from the camera head's inputs at init to log f: is the cue there?"""
+    cfg = ModelConfig.from_dict(config.model)
+    net = UniDepthNet(cfg)
+    x_tr, k_tr = _views(config, "train", n_train)
+    x_va, k_va = _views(config, "val", n_val)
+    params = net.init(jax.random.PRNGKey(0), jnp.asarray(x_tr[:1]))["params"]
+
+    @jax.jit
+    def inputs(x):
+        _, st = net.apply(
+            {"params": params},
+            x,
+            capture_intermediates=lambda m, _: m.name in ("input_adapter", "token_adapter"),
+            mutable=["intermediates"],
+        )
+        feats = jax.tree.leaves(st["intermediates"])
+        if pooled:  # what attention with uniform weights sees: the mean over tokens
+            return jnp.concatenate([f.mean(1) if f.ndim == 3 else f for f in feats], axis=1)
+        return jnp.concatenate([f.reshape(len(x), -1) for f in feats], axis=1)
+
+    def design(x):
+        return np.concatenate(
+            [np.asarray(inputs(jnp.asarray(x[i : i + 16]))) for i in range(0, len(x), 16)]
+        )
+
+    def target(k, hw):
+        return np.log(k[:, 0, 0] / (max(hw) / 2))
+
+    a_tr, a_va = design(x_tr), design(x_va)
+    y_tr, y_va = target(k_tr, x_tr.shape[1:3]), target(k_va, x_va.shape[1:3])
+    mu, sd = a_tr.mean(0), a_tr.std(0) + 1e-6
+    a_tr, a_va = (a_tr - mu) / sd, (a_va - mu) / sd
+    # Lambda chosen on the last fifth of the training views, then refit on all of them.
+    cut = len(a_tr) * 4 // 5
+
+    def fit(a, y, lam):
+        gram = a @ a.T + lam * np.eye(len(a))  # dual form: more features than views
+        return a.T @ np.linalg.solve(gram, y - y.mean()), y.mean()
+
+    def corr(a, y, w, b):
+        return float(np.corrcoef(a @ w + b, y)[0, 1])
+
+    lams = [10.0**e for e in range(0, 7)]
+    scores = [corr(a_tr[cut:], y_tr[cut:], *fit(a_tr[:cut], y_tr[:cut], lam)) for lam in lams]
+    lam = lams[int(np.argmax(scores))]
+    w, b = fit(a_tr, y_tr, lam)
+    print(
+        f"ridge on the camera head's inputs at init, {'token means' if pooled else 'all tokens'} "
+        f"({a_tr.shape[1]} features, "
+        f"{len(a_tr)} train views, lambda {lam:g}): held-out corr(log f) "
+        f"{corr(a_va, y_va, w, b):.3f} on {len(a_va)} views of the val scenes "
+        f"(GT log-f std {y_va.std():.3f})"
+    )
+
+
 def _adam_step(loss_fn, opt: optax.GradientTransformation):
     """A jitted (params, state) -> (params, state, loss, aux) step of `opt` on `loss_fn`."""
 
@@ -104,14 +270,26 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--batch", type=int, default=16, help="views in the fixed batch")
     ap.add_argument("--crop", default="none", help="data.augment.crop_mode of the batch")
+    ap.add_argument("--stream", action="store_true")
+    ap.add_argument("--train", default="head,all", help="--stream: head and/or all")
+    ap.add_argument("--eval-every", type=int, default=250)
+    ap.add_argument("--loss", default="rays", help="--stream: rays (official) or logf")
+    ap.add_argument("--ridge", type=int, default=0, help="train views for the ridge probe")
     args = ap.parse_args()
     config = load_experiment(args.config)
     if args.ckpt:
         probe_checkpoint(args.ckpt, config, args.limit)
     if args.overfit:
         overfit(config, [float(v) for v in args.lr.split(",")], args.steps, args.batch, args.crop)
-    if not (args.ckpt or args.overfit):
-        ap.error("give --ckpt WORKDIR and/or --overfit")
+    if args.stream:
+        lr = float(args.lr.split(",")[0])
+        train = args.train.split(",")
+        stream(config, lr, args.steps, train, args.eval_every, args.limit, args.loss)
+    if args.ridge:
+        for pooled in (False, True):
+            ridge(config, args.ridge, 256, pooled)
+    if not (args.ckpt or args.overfit or args.stream or args.ridge):
+        ap.error("give --ckpt WORKDIR, --overfit, --stream and/or --ridge N")
 
 
 if __name__ == "__main__":
