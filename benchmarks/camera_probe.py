@@ -120,15 +120,29 @@ def _held_out(cfg: ModelConfig, config: object, params: dict, limit: int) -> str
 
 
 def stream(
-    config: object, lr: float, steps: int, train: list[str], every: int, limit: int, loss: str
+    config: object,
+    lr: float,
+    steps: int,
+    train: list[str],
+    every: int,
+    limit: int,
+    loss: str,
+    adapter_scale: float = 1.0,
 ) -> None:
     """Fit the camera loss on the training stream; print held-out camera metrics."""
     for which in train:
-        _stream_one(config, which, lr, steps, every, limit, loss)
+        _stream_one(config, which, lr, steps, every, limit, loss, adapter_scale)
 
 
 def _stream_one(
-    config: object, which: str, lr: float, steps: int, every: int, limit: int, loss: str
+    config: object,
+    which: str,
+    lr: float,
+    steps: int,
+    every: int,
+    limit: int,
+    loss: str,
+    adapter_scale: float = 1.0,
 ) -> None:
     cfg = ModelConfig.from_dict(config.model)
     net = UniDepthNet(cfg)
@@ -136,6 +150,10 @@ def _stream_one(
     it = pipeline.make_train_iterator(config.data)
     b = next(it)
     params = net.init(jax.random.PRNGKey(0), jnp.asarray(b["image"][:1]))["params"]
+    if adapter_scale != 1.0:  # the level features' scale against the position embeddings
+        dec = dict(params["pixel_decoder"])
+        dec["input_adapter"] = jax.tree.map(lambda v: v * adapter_scale, dec["input_adapter"])
+        params = dict(params, pixel_decoder=dec)
 
     def label(path, _):
         names = [str(getattr(k, "key", "")) for k in path]
@@ -274,6 +292,9 @@ def main() -> None:
     ap.add_argument("--train", default="head,all", help="--stream: head and/or all")
     ap.add_argument("--eval-every", type=int, default=250)
     ap.add_argument("--loss", default="rays", help="--stream: rays (official) or logf")
+    ap.add_argument(
+        "--adapter-scale", type=float, default=1.0, help="--stream: input_adapter init x this"
+    )
     ap.add_argument("--ridge", type=int, default=0, help="train views for the ridge probe")
     args = ap.parse_args()
     config = load_experiment(args.config)
@@ -284,7 +305,16 @@ def main() -> None:
     if args.stream:
         lr = float(args.lr.split(",")[0])
         train = args.train.split(",")
-        stream(config, lr, args.steps, train, args.eval_every, args.limit, args.loss)
+        stream(
+            config,
+            lr,
+            args.steps,
+            train,
+            args.eval_every,
+            args.limit,
+            args.loss,
+            args.adapter_scale,
+        )
     if args.ridge:
         for pooled in (False, True):
             ridge(config, args.ridge, 256, pooled)
