@@ -57,17 +57,27 @@ def probe_checkpoint(ckpt: str, config: object, limit: int) -> None:
     print(f"{'dataset':20s} {'corr(log f)':>11s} {'std pred':>9s} {'std GT':>7s} "
           f"{'ARel_C':>7s} {'ARel_C0':>8s}")  # fmt: skip
     for name, src in pipeline.make_eval_sources(config.data).items():
-        gt_K, pred_K, hw = [], [], []
+        corr, sp, sg, arel, const = _camera_stats(
+            [src], lambda rgb: model.infer(rgb)["intrinsics_pred"], limit
+        )
+        print(f"{name:20s} {corr:11.3f} {sp:9.4f} {sg:7.3f} {arel:7.4f} {const:8.4f}")
+
+
+def _camera_stats(sources: list, predict, limit: int) -> tuple[float, ...]:
+    """corr(log f), pred and GT log-f std, ARel_C and ARel_C0 of `predict(rgb) -> K` over
+    the first `limit` images of each source."""
+    gt_K, pred_K, hw = [], [], []
+    for src in sources:
         for b in pipeline.eval_batches(src, batch_size=16, limit=min(limit, len(src))):
             gt_K.append(np.asarray(b["K"]))
-            pred_K.append(np.asarray(model.infer(b["rgb"])["intrinsics_pred"]))
+            pred_K.append(np.asarray(predict(b["rgb"])))
             hw += [b["depth"].shape[1:3]] * len(b["K"])
-        K, P = np.concatenate(gt_K), np.concatenate(pred_K)
-        lg, lp = np.log(K[:, 0, 0]), np.log(P[:, 0, 0])
-        corr = float(np.corrcoef(lg, lp)[0, 1]) if lp.std() > 0 else float("nan")
-        arel = float(np.mean(M.camera_metrics(K, P)["ARel_C"]))
-        const = float(np.mean(M.camera_metrics(K, M.best_constant_camera(K, hw))["ARel_C"]))
-        print(f"{name:20s} {corr:11.3f} {lp.std():9.4f} {lg.std():7.3f} {arel:7.4f} {const:8.4f}")
+    K, P = np.concatenate(gt_K), np.concatenate(pred_K)
+    lg, lp = np.log(K[:, 0, 0]), np.log(P[:, 0, 0])
+    corr = float(np.corrcoef(lg, lp)[0, 1]) if lp.std() > 0 else float("nan")
+    arel = float(np.mean(M.camera_metrics(K, P)["ARel_C"]))
+    const = float(np.mean(M.camera_metrics(K, M.best_constant_camera(K, hw))["ARel_C"]))
+    return corr, float(lp.std()), float(lg.std()), arel, const
 
 
 def overfit(config: object, lrs: list[float], steps: int, batch: int, crop: str) -> None:
@@ -97,24 +107,13 @@ def overfit(config: object, lrs: list[float], steps: int, batch: int, crop: str)
                       f"pred log-f std {float(jnp.log(f).std()):.3f}")  # fmt: skip
 
 
-def _held_out(cfg: ModelConfig, config: object, params: dict, limit: int) -> str:
+def _held_out(infer, config: object, params: dict, limit: int) -> str:
     """corr(log f), ARel_C and ARel_C0 over the held-out scenes, as one line."""
-    from unidepth_jax.inference import build_infer_fn
-
-    infer = build_infer_fn(cfg)
-    gt_K, pred_K, hw = [], [], []
-    for src in pipeline.make_eval_sources(config.data).values():
-        for b in pipeline.eval_batches(src, batch_size=16, limit=min(limit, len(src))):
-            gt_K.append(np.asarray(b["K"]))
-            pred_K.append(np.asarray(infer(params, jnp.asarray(b["rgb"]), None)["intrinsics_pred"]))
-            hw += [b["depth"].shape[1:3]] * len(b["K"])
-    K, P = np.concatenate(gt_K), np.concatenate(pred_K)
-    lg, lp = np.log(K[:, 0, 0]), np.log(P[:, 0, 0])
-    corr = float(np.corrcoef(lg, lp)[0, 1]) if lp.std() > 0 else float("nan")
-    arel = float(np.mean(M.camera_metrics(K, P)["ARel_C"]))
-    const = float(np.mean(M.camera_metrics(K, M.best_constant_camera(K, hw))["ARel_C"]))
+    sources = list(pipeline.make_eval_sources(config.data).values())
+    predict = lambda rgb: infer(params, jnp.asarray(rgb), None)["intrinsics_pred"]  # noqa: E731
+    corr, sp, _, arel, const = _camera_stats(sources, predict, limit)
     return (
-        f"held-out corr(log f) {corr:6.3f}, pred std {lp.std():.3f}, "
+        f"held-out corr(log f) {corr:6.3f}, pred std {sp:.3f}, "
         f"ARel_C {arel:.4f} (ARel_C0 {const:.4f})"
     )
 
@@ -144,8 +143,11 @@ def _stream_one(
     loss: str,
     adapter_scale: float = 1.0,
 ) -> None:
+    from unidepth_jax.inference import build_infer_fn
+
     cfg = ModelConfig.from_dict(config.model)
     net = UniDepthNet(cfg)
+    infer = build_infer_fn(cfg)  # built once: every held-out pass reuses its compile
     head = ("camera_layer", "token_adapter", "input_adapter", "level_embed")
     it = pipeline.make_train_iterator(config.data)
     b = next(it)
@@ -182,7 +184,7 @@ def _stream_one(
     for i in range(steps + 1):
         if i % every == 0:
             tail = f", train loss {np.mean(run):.4f}" if run else ""
-            line = _held_out(cfg, config, params, limit)
+            line = _held_out(infer, config, params, limit)
             print(f"{which} lr {lr:g} step {i:5d}: {line}{tail}", flush=True)
             run = []
         if i == steps:
