@@ -4,6 +4,8 @@
     python benchmarks/camera_probe.py --overfit --lr 1e-4,1e-3         # capacity / stability
     python benchmarks/camera_probe.py --stream --train head,all --steps 1500  # generalisation
     python benchmarks/camera_probe.py --ridge 1024                     # is the cue linear?
+    python benchmarks/camera_probe.py --head-fit 1024 --batch 0 --variants official,linear
+    python benchmarks/camera_probe.py --cnn flatten --batch 32 --set data.augment.crop_mode=none
 
 `--ckpt`: on the config's held-out scenes, the correlation of predicted and GT log focal
 length, their spreads (a head that predicts one camera for every image has spread ~0) and
@@ -27,6 +29,16 @@ head's inputs at init (the adapted level features and class tokens, flattened) o
 training views to log f on 256 augmented views of the held-out scenes: how much of the cue a
 linear read-out of the untrained features holds; then the same from the features' means over
 tokens (what an attention pooling with uniform weights, as at init, passes on).
+
+`--head-fit N`: the camera head's call arguments at init for N training views and 256 val
+views, computed once; then only a head is trained on them (Adam, log-f squared error, full
+batch with `--batch 0`): `official` (the model's CameraHead from its init), `linear` / `mlp`
+(a read-out of the token means); a `-nopos` suffix zeroes the position/level embeddings.
+Train and val corr show whether a head fits, memorises or generalises the frozen features.
+
+`--cnn mean|flatten`: a plain strided CNN trained on the images alone (the training stream,
+log-f loss), no UniDepth part: how much of the field of view the pixels give away at all.
+`--set key=value` (repeatable) overrides the config, e.g. `data.augment.crop_mode=none`.
 """
 
 from __future__ import annotations
@@ -40,6 +52,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+import flax.linen as nn  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import optax  # noqa: E402
@@ -174,12 +187,7 @@ def _stream_one(
         gt_rays, _ = geometry.generate_rays(K, x.shape[1:3])
         return losses.camera_loss(out["rays"], gt_rays).mean()
 
-    @jax.jit
-    def step(p, s, x, K):
-        value, g = jax.value_and_grad(loss_fn)(p, x, K)
-        u, s = opt.update(g, s, p)
-        return optax.apply_updates(p, u), s, value
-
+    step = _data_step(loss_fn, opt)
     run = []
     for i in range(steps + 1):
         if i % every == 0:
@@ -267,6 +275,195 @@ def ridge(config: object, n_train: int, n_val: int, pooled: bool = False) -> Non
     )
 
 
+def _head_inputs(config: object, n_train: int, n_val: int) -> tuple:
+    """The camera head's call arguments (features, tokens, pos) at init for augmented
+    train and val views, with the views' target log focal lengths (head units)."""
+    cfg = ModelConfig.from_dict(config.model)
+    net = UniDepthNet(cfg)
+    x_tr, k_tr = _views(config, "train", n_train)
+    x_va, k_va = _views(config, "val", n_val)
+    params = net.init(jax.random.PRNGKey(0), jnp.asarray(x_tr[:1]))["params"]
+
+    @jax.jit
+    def inputs(x):
+        seen = []
+
+        def grab(next_fun, args, kwargs, context):
+            if context.module.name == "camera_layer" and context.method_name == "__call__":
+                seen.append(args)
+            return next_fun(*args, **kwargs)
+
+        with nn.intercept_methods(grab):
+            net.apply({"params": params}, x)
+        return seen[0]
+
+    def collect(x):
+        parts = [inputs(jnp.asarray(x[i : i + 16])) for i in range(0, len(x), 16)]
+        return tuple(np.concatenate([np.asarray(p[j]) for p in parts]) for j in range(3))
+
+    def target(k, hw):
+        half = max(hw) / 2
+        return np.log(np.stack([k[:, 0, 0], k[:, 1, 1]], -1) / half)
+
+    head_params = params["pixel_decoder"]["camera_layer"]
+    return (
+        collect(x_tr),
+        target(k_tr, x_tr.shape[1:3]),
+        collect(x_va),
+        target(k_va, x_va.shape[1:3]),
+        cfg,
+        head_params,
+    )
+
+
+class _MeanReadout(nn.Module):
+    """Variant heads on the token means of the head's inputs: `hidden` 0 = linear."""
+
+    hidden: int = 0
+
+    @nn.compact
+    def __call__(self, features, tokens, pos):
+        z = jnp.concatenate([features.mean(1), tokens.reshape(len(tokens), -1)], -1)
+        if self.hidden:
+            z = nn.gelu(nn.Dense(self.hidden)(nn.LayerNorm()(z)))
+        return jnp.tile(nn.Dense(2)(z), (1, 2))
+
+
+def head_fit(
+    config: object, n_train: int, variants: list[str], lrs: list[float], steps: int, batch: int
+) -> None:
+    """Train camera-head variants alone on fixed, precomputed inputs; print train/val corr."""
+    from unidepth_jax.models.camera_head import CameraHead
+
+    (f_tr, t_tr, p_tr), y_tr, (f_va, t_va, p_va), y_va, cfg, init_head = _head_inputs(
+        config, n_train, 256
+    )
+    dc = cfg.decoder
+    print(
+        f"{len(f_tr)} train / {len(f_va)} val views; features {f_tr.shape}, tokens {t_tr.shape};"
+        f" GT log-f std train {y_tr[:, 0].std():.3f}, val {y_va[:, 0].std():.3f}"
+    )
+    for variant in variants:
+        kind = variant.removesuffix("-nopos")
+        if kind == "official":
+            head = CameraHead(dc.hidden_dim, dc.num_heads, dc.expansion)
+        elif kind in ("linear", "mlp"):
+            head = _MeanReadout(0 if kind == "linear" else 256)
+        else:
+            raise ValueError(f"unknown head variant {variant!r}")
+        for lr in lrs:
+            if kind == "official":
+                params = init_head
+            else:
+                probe_args = [jnp.asarray(a[:2]) for a in (f_tr, t_tr, p_tr)]
+                params = head.init(jax.random.PRNGKey(0), *probe_args)["params"]
+            pos_scale = 0.0 if variant.endswith("-nopos") else 1.0
+            train, val = (f_tr, t_tr, p_tr * pos_scale, y_tr), (f_va, t_va, p_va * pos_scale, y_va)
+            _fit_head(head, params, f"{variant} lr {lr:g}", lr, steps, batch, train, val)
+
+
+def _fit_head(head, params, label: str, lr: float, steps: int, batch: int, train, val) -> None:
+    """Adam on log-f squared error of `head` over (features, tokens, pos, y) arrays."""
+
+    def predict(p, f, t, pos):
+        return head.apply({"params": p}, f, t, pos)[:, :2]
+
+    def loss_fn(p, f, t, pos, y):
+        return jnp.mean((predict(p, f, t, pos) - y) ** 2)
+
+    step = _data_step(loss_fn, optax.adam(lr))
+    state = step.opt.init(params)
+    pred = jax.jit(predict)
+
+    def corr(p, f, t, pos, y):
+        out = np.concatenate(
+            [
+                np.asarray(pred(p, *(a[i : i + 256] for a in (f, t, pos))))
+                for i in range(0, len(f), 256)
+            ]
+        )
+        return float(np.corrcoef(out[:, 0], y[:, 0])[0, 1]) if out[:, 0].std() else 0.0
+
+    rng = np.random.default_rng(0)
+    for i in range(steps + 1):
+        if i % max(steps // 8, 1) == 0:
+            print(
+                f"{label:24s} step {i:5d}: train corr {corr(params, *train):6.3f}, "
+                f"val corr {corr(params, *val):6.3f}",
+                flush=True,
+            )
+        idx = rng.choice(len(train[0]), batch, replace=False) if batch else slice(None)
+        params, state, _ = step(params, state, *(a[idx] for a in train))
+
+
+class _PlainCnn(nn.Module):
+    """A small strided CNN regressing (log fx, log fy): an image-only check of the cue.
+
+    `flatten` reads the last feature map with a dense layer (keeps where things are in the
+    image, which vanishing-point geometry needs) instead of averaging it over positions."""
+
+    flatten: bool = False
+
+    @nn.compact
+    def __call__(self, x):
+        for width in (32, 64, 128, 128):
+            x = nn.relu(nn.LayerNorm()(nn.Conv(width, (3, 3), strides=2)(x)))
+        x = x.reshape(len(x), -1) if self.flatten else x.mean((1, 2))
+        return nn.Dense(2)(nn.relu(nn.Dense(256)(x)) if self.flatten else x)
+
+
+def cnn(
+    config: object, lr: float, steps: int, batch: int, every: int, flatten: bool = False
+) -> None:
+    """Train `_PlainCnn` on the training stream's views, log-f squared error; held-out corr."""
+    import copy
+
+    c = copy.deepcopy(config)
+    c.data.global_batch_size = max(batch // 2, 1)
+    it = pipeline.make_train_iterator(c.data)
+    x_va, k_va = _views(config, "val", 256)
+    half = max(x_va.shape[1:3]) / 2
+    y_va = np.log(k_va[:, 0, 0] / half)
+    net = _PlainCnn(flatten)
+    params = net.init(jax.random.PRNGKey(0), jnp.asarray(x_va[:1]))["params"]
+
+    def loss_fn(p, x, K):
+        y = jnp.log(jnp.stack([K[:, 0, 0], K[:, 1, 1]], -1) / half)
+        return jnp.mean((net.apply({"params": p}, x) - y) ** 2)
+
+    step = _data_step(loss_fn, optax.adam(lr))
+    state = step.opt.init(params)
+
+    pred = jax.jit(lambda p, x: net.apply({"params": p}, x)[:, 0])
+    run = []
+    for i in range(steps + 1):
+        if i % every == 0:
+            out = np.asarray(pred(params, jnp.asarray(x_va)))
+            r = float(np.corrcoef(out, y_va)[0, 1]) if out.std() else 0.0
+            tail = f", train loss {np.mean(run):.4f}" if run else ""
+            print(f"cnn lr {lr:g} step {i:5d}: held-out corr(log f) {r:6.3f}{tail}", flush=True)
+            run = []
+        if i == steps:
+            break
+        b = next(it)
+        params, state, value = step(params, state, jnp.asarray(b["image"]), jnp.asarray(b["K"]))
+        run.append(float(value))
+
+
+def _data_step(loss_fn, opt: optax.GradientTransformation):
+    """A jitted (params, state, *batch) -> (params, state, loss) step of `opt` on
+    `loss_fn(params, *batch)`; the optimiser rides along as `step.opt`."""
+
+    @jax.jit
+    def step(p, s, *batch):
+        value, g = jax.value_and_grad(loss_fn)(p, *batch)
+        u, s = opt.update(g, s, p)
+        return optax.apply_updates(p, u), s, value
+
+    step.opt = opt
+    return step
+
+
 def _adam_step(loss_fn, opt: optax.GradientTransformation):
     """A jitted (params, state) -> (params, state, loss, aux) step of `opt` on `loss_fn`."""
 
@@ -277,6 +474,23 @@ def _adam_step(loss_fn, opt: optax.GradientTransformation):
         return optax.apply_updates(p, u), s, loss, aux
 
     return step
+
+
+def _override(config: object, items: list[str]) -> None:
+    """Apply `key.path=value` overrides (Python literals, else strings) to the config."""
+    import ast
+
+    for item in items:
+        key, _, text = item.partition("=")
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            value = text
+        *parents, leaf = key.split(".")
+        node = config
+        for name in parents:
+            node = node[name]
+        node[leaf] = value
 
 
 def main() -> None:
@@ -298,8 +512,13 @@ def main() -> None:
         "--adapter-scale", type=float, default=1.0, help="--stream: input_adapter init x this"
     )
     ap.add_argument("--ridge", type=int, default=0, help="train views for the ridge probe")
+    ap.add_argument("--head-fit", type=int, default=0, help="train views for --head-fit")
+    ap.add_argument("--cnn", default="", help="a plain CNN on the images alone: mean|flatten")
+    ap.add_argument("--variants", default="official,linear", help="--head-fit heads")
+    ap.add_argument("--set", action="append", default=[], help="config override key=value")
     args = ap.parse_args()
     config = load_experiment(args.config)
+    _override(config, args.set)
     if args.ckpt:
         probe_checkpoint(args.ckpt, config, args.limit)
     if args.overfit:
@@ -320,7 +539,13 @@ def main() -> None:
     if args.ridge:
         for pooled in (False, True):
             ridge(config, args.ridge, 256, pooled)
-    if not (args.ckpt or args.overfit or args.stream or args.ridge):
+    if args.head_fit:
+        lrs = [float(v) for v in args.lr.split(",")]
+        head_fit(config, args.head_fit, args.variants.split(","), lrs, args.steps, args.batch)
+    if args.cnn:
+        lr = float(args.lr.split(",")[0])
+        cnn(config, lr, args.steps, args.batch, args.eval_every, args.cnn == "flatten")
+    if not (args.ckpt or args.overfit or args.stream or args.ridge or args.head_fit or args.cnn):
         ap.error("give --ckpt WORKDIR, --overfit, --stream and/or --ridge N")
 
 
