@@ -93,6 +93,11 @@ def _camera_stats(sources: list, predict, limit: int) -> tuple[float, ...]:
     return corr, float(lp.std()), float(lg.std()), arel, const
 
 
+def _log_focal(K, hw: tuple[int, int]) -> jax.Array:
+    """(N, 2) log(fx, fy) in the head's own units (focal / half the longer side)."""
+    return jnp.log(jnp.stack([K[:, 0, 0], K[:, 1, 1]], -1) / (max(hw) / 2))
+
+
 def overfit(config: object, lrs: list[float], steps: int, batch: int, crop: str) -> None:
     """Fit the camera loss on one fixed batch for each learning rate; print the trajectory."""
     config.data.augment.crop_mode = crop
@@ -112,9 +117,9 @@ def overfit(config: object, lrs: list[float], steps: int, batch: int, crop: str)
         opt = optax.adam(lr)
         state = opt.init(params)
 
-        step = _adam_step(loss_fn, opt)
+        step = _data_step(loss_fn, opt, has_aux=True)
         for i in range(steps + 1):
-            params, state, loss, f = step(params, state)
+            params, state, (loss, f) = step(params, state)
             if i % 50 == 0:
                 print(f"lr {lr:g} step {i:4d}: camera loss {float(loss):.4f}, "
                       f"pred log-f std {float(jnp.log(f).std()):.3f}")  # fmt: skip
@@ -181,9 +186,7 @@ def _stream_one(
     def loss_fn(p, x, K):
         out = net.apply({"params": p}, x)
         if loss == "logf":  # the focal lengths' log directly, in the head's own units
-            half = max(x.shape[1:3]) / 2
-            target = jnp.log(jnp.stack([K[:, 0, 0], K[:, 1, 1]], -1) / half)
-            return jnp.mean((out["camera_raw"][:, :2] - target) ** 2)
+            return jnp.mean((out["camera_raw"][:, :2] - _log_focal(K, x.shape[1:3])) ** 2)
         gt_rays, _ = geometry.generate_rays(K, x.shape[1:3])
         return losses.camera_loss(out["rays"], gt_rays).mean()
 
@@ -245,11 +248,9 @@ def ridge(config: object, n_train: int, n_val: int, pooled: bool = False) -> Non
             [np.asarray(inputs(jnp.asarray(x[i : i + 16]))) for i in range(0, len(x), 16)]
         )
 
-    def target(k, hw):
-        return np.log(k[:, 0, 0] / (max(hw) / 2))
-
     a_tr, a_va = design(x_tr), design(x_va)
-    y_tr, y_va = target(k_tr, x_tr.shape[1:3]), target(k_va, x_va.shape[1:3])
+    y_tr = np.asarray(_log_focal(k_tr, x_tr.shape[1:3]))[:, 0]
+    y_va = np.asarray(_log_focal(k_va, x_va.shape[1:3]))[:, 0]
     mu, sd = a_tr.mean(0), a_tr.std(0) + 1e-6
     a_tr, a_va = (a_tr - mu) / sd, (a_va - mu) / sd
     # Lambda chosen on the last fifth of the training views, then refit on all of them.
@@ -301,16 +302,12 @@ def _head_inputs(config: object, n_train: int, n_val: int) -> tuple:
         parts = [inputs(jnp.asarray(x[i : i + 16])) for i in range(0, len(x), 16)]
         return tuple(np.concatenate([np.asarray(p[j]) for p in parts]) for j in range(3))
 
-    def target(k, hw):
-        half = max(hw) / 2
-        return np.log(np.stack([k[:, 0, 0], k[:, 1, 1]], -1) / half)
-
     head_params = params["pixel_decoder"]["camera_layer"]
     return (
         collect(x_tr),
-        target(k_tr, x_tr.shape[1:3]),
+        np.asarray(_log_focal(k_tr, x_tr.shape[1:3])),
         collect(x_va),
-        target(k_va, x_va.shape[1:3]),
+        np.asarray(_log_focal(k_va, x_va.shape[1:3])),
         cfg,
         head_params,
     )
@@ -399,7 +396,7 @@ def _fit_head(head, params, label: str, lr: float, steps: int, batch: int, train
 class _PlainCnn(nn.Module):
     """A small strided CNN regressing (log fx, log fy): an image-only check of the cue.
 
-    `flatten` reads the last feature map with a dense layer (keeps where things are in the
+    `flatten` reads the whole last feature map with an MLP (keeps where things are in the
     image, which vanishing-point geometry needs) instead of averaging it over positions."""
 
     flatten: bool = False
@@ -422,14 +419,12 @@ def cnn(
     c.data.global_batch_size = max(batch // 2, 1)
     it = pipeline.make_train_iterator(c.data)
     x_va, k_va = _views(config, "val", 256)
-    half = max(x_va.shape[1:3]) / 2
-    y_va = np.log(k_va[:, 0, 0] / half)
+    y_va = np.asarray(_log_focal(k_va, x_va.shape[1:3]))[:, 0]
     net = _PlainCnn(flatten)
     params = net.init(jax.random.PRNGKey(0), jnp.asarray(x_va[:1]))["params"]
 
     def loss_fn(p, x, K):
-        y = jnp.log(jnp.stack([K[:, 0, 0], K[:, 1, 1]], -1) / half)
-        return jnp.mean((net.apply({"params": p}, x) - y) ** 2)
+        return jnp.mean((net.apply({"params": p}, x) - _log_focal(K, x.shape[1:3])) ** 2)
 
     step = _data_step(loss_fn, optax.adam(lr))
     state = step.opt.init(params)
@@ -450,29 +445,17 @@ def cnn(
         run.append(float(value))
 
 
-def _data_step(loss_fn, opt: optax.GradientTransformation):
-    """A jitted (params, state, *batch) -> (params, state, loss) step of `opt` on
-    `loss_fn(params, *batch)`; the optimiser rides along as `step.opt`."""
+def _data_step(loss_fn, opt: optax.GradientTransformation, has_aux: bool = False):
+    """A jitted (params, state, *batch) -> (params, state, value) step of `opt` on
+    `loss_fn(params, *batch)` (value = (loss, aux) with `has_aux`); `step.opt` is `opt`."""
 
     @jax.jit
     def step(p, s, *batch):
-        value, g = jax.value_and_grad(loss_fn)(p, *batch)
+        value, g = jax.value_and_grad(loss_fn, has_aux=has_aux)(p, *batch)
         u, s = opt.update(g, s, p)
         return optax.apply_updates(p, u), s, value
 
     step.opt = opt
-    return step
-
-
-def _adam_step(loss_fn, opt: optax.GradientTransformation):
-    """A jitted (params, state) -> (params, state, loss, aux) step of `opt` on `loss_fn`."""
-
-    @jax.jit
-    def step(p, s):
-        (loss, aux), g = jax.value_and_grad(loss_fn, has_aux=True)(p)
-        u, s = opt.update(g, s, p)
-        return optax.apply_updates(p, u), s, loss, aux
-
     return step
 
 
@@ -546,7 +529,7 @@ def main() -> None:
         lr = float(args.lr.split(",")[0])
         cnn(config, lr, args.steps, args.batch, args.eval_every, args.cnn == "flatten")
     if not (args.ckpt or args.overfit or args.stream or args.ridge or args.head_fit or args.cnn):
-        ap.error("give --ckpt WORKDIR, --overfit, --stream and/or --ridge N")
+        ap.error("give --ckpt WORKDIR, --overfit, --stream, --ridge N, --head-fit N or --cnn KIND")
 
 
 if __name__ == "__main__":
