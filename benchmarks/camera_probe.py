@@ -222,13 +222,19 @@ def _views(config: object, split: str, n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(xs)[:n], np.concatenate(ks)[:n]
 
 
-def ridge(config: object, n_train: int, n_val: int, pooled: bool = False) -> None:
-    """Ridge regression from the camera head's inputs at init to log f: is the cue there?"""
+def _net_and_views(config: object, n_train: int, n_val: int) -> tuple:
+    """(ModelConfig, UniDepthNet, init params, train views, val views) for the probes that
+    read the network's internals at init."""
     cfg = ModelConfig.from_dict(config.model)
     net = UniDepthNet(cfg)
-    x_tr, k_tr = _views(config, "train", n_train)
-    x_va, k_va = _views(config, "val", n_val)
-    params = net.init(jax.random.PRNGKey(0), jnp.asarray(x_tr[:1]))["params"]
+    train, val = _views(config, "train", n_train), _views(config, "val", n_val)
+    params = net.init(jax.random.PRNGKey(0), jnp.asarray(train[0][:1]))["params"]
+    return cfg, net, params, train, val
+
+
+def ridge(config: object, n_train: int, n_val: int, pooled: bool = False) -> None:
+    """Ridge regression from the camera head's inputs at init to log f: is the cue there?"""
+    cfg, net, params, (x_tr, k_tr), (x_va, k_va) = _net_and_views(config, n_train, n_val)
 
     @jax.jit
     def inputs(x):
@@ -279,11 +285,7 @@ def ridge(config: object, n_train: int, n_val: int, pooled: bool = False) -> Non
 def _head_inputs(config: object, n_train: int, n_val: int) -> tuple:
     """The camera head's call arguments (features, tokens, pos) at init for augmented
     train and val views, with the views' target log focal lengths (head units)."""
-    cfg = ModelConfig.from_dict(config.model)
-    net = UniDepthNet(cfg)
-    x_tr, k_tr = _views(config, "train", n_train)
-    x_va, k_va = _views(config, "val", n_val)
-    params = net.init(jax.random.PRNGKey(0), jnp.asarray(x_tr[:1]))["params"]
+    cfg, net, params, (x_tr, k_tr), (x_va, k_va) = _net_and_views(config, n_train, n_val)
 
     @jax.jit
     def inputs(x):
