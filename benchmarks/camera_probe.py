@@ -38,7 +38,8 @@ Train and val corr show whether a head fits, memorises or generalises the frozen
 
 `--cnn mean|flatten`: a plain strided CNN trained on the images alone (the training stream,
 log-f loss), no UniDepth part: how much of the field of view the pixels give away at all.
-`--set key=value` (repeatable) overrides the config, e.g. `data.augment.crop_mode=none`.
+`--set key=value` (repeatable) overrides the config, e.g. `data.augment.crop_mode=none`, or
+`--set 'data.datasets.*.oblique_deg=(30,60)'` (every training dataset).
 """
 
 from __future__ import annotations
@@ -462,8 +463,24 @@ def _data_step(loss_fn, opt: optax.GradientTransformation, has_aux: bool = False
 
 
 def _override(config: object, items: list[str]) -> None:
-    """Apply `key.path=value` overrides (Python literals, else strings) to the config."""
+    """Apply `key.path=value` overrides (Python literals, else strings) to the config.
+
+    A path part may be a list index or `*` (every item), e.g. `data.datasets.*.oblique_deg`.
+    """
     import ast
+
+    def assign(node, path: list[str], value) -> None:
+        name, rest = path[0], path[1:]
+        if isinstance(node, list | tuple):
+            targets = node if name == "*" else [node[int(name)]]
+            if not rest:
+                raise ValueError(f"cannot replace list items with --set ({name!r})")
+            for item in targets:
+                assign(item, rest, value)
+        elif rest:
+            assign(node[name], rest, value)
+        else:
+            node[name] = value
 
     for item in items:
         key, _, text = item.partition("=")
@@ -471,11 +488,7 @@ def _override(config: object, items: list[str]) -> None:
             value = ast.literal_eval(text)
         except (ValueError, SyntaxError):
             value = text
-        *parents, leaf = key.split(".")
-        node = config
-        for name in parents:
-            node = node[name]
-        node[leaf] = value
+        assign(config, key.split("."), value)
 
 
 def main() -> None:

@@ -111,3 +111,38 @@ def test_images_have_texture_and_both_scene_kinds_occur():
     x = ds[0]["rgb"].astype(np.float64)
     assert x.std() > 10  # not flat colour
     assert np.abs(np.diff(x, axis=1)).mean() > 1.0
+
+
+def test_oblique_cameras_turn_off_the_walls_and_the_street():
+    """`oblique_deg` sets the yaw off the scene's axes; the default views are unchanged."""
+    from unidepth_jax.data import synthetic
+
+    def off_axis(build, oblique, n=24):
+        out = []
+        for i in range(n):
+            sc, _, _ = build(np.random.default_rng([7, i]), oblique_deg=oblique)
+            yaw = math.degrees(sc.path["yaw"])
+            out.append(abs((yaw + 45.0) % 90.0 - 45.0))  # degrees off the nearest axis
+        return np.array(out)
+
+    for build in (synthetic._build_room, synthetic._build_street):
+        # Off by 30-60 degrees from one axis is 30-45 degrees from the nearest one.
+        oblique = off_axis(build, (30.0, 60.0))
+        assert oblique.min() >= 29.999 and oblique.max() <= 45.0 + 1e-9
+        assert (off_axis(build, None) < 25.0).mean() > 0.4  # the default: often near an axis
+    default = SyntheticScenes("mixed", num_samples=4, image_size=SIZE)
+    turned = SyntheticScenes("mixed", num_samples=4, image_size=SIZE, oblique_deg=(30, 60))
+    for i in range(4):
+        np.testing.assert_array_equal(default[i]["K"], turned[i]["K"])  # the same cameras
+        assert not np.array_equal(default[i]["rgb"], turned[i]["rgb"])  # seen from elsewhere
+    with pytest.raises(ValueError, match="oblique_deg"):
+        SyntheticScenes("indoor", oblique_deg=(60, 30))
+    # The config check names the field before any training starts.
+    from unidepth_jax.data.config import dataset_entry, default_data_config, validate_data_config
+
+    c = default_data_config()
+    c.datasets = [dataset_entry("synthetic", oblique_deg=(30.0, 95.0))]
+    with pytest.raises(ValueError, match=r"datasets\[0\]\.oblique_deg"):
+        validate_data_config(c)
+    c.datasets = [dataset_entry("synthetic", oblique_deg=(30.0, 60.0))]
+    validate_data_config(c)

@@ -27,6 +27,9 @@ _ENTRY_DEFAULTS: dict[str, dict[str, Any]] = {
         max_range=None,  # depth beyond it is 0 (default: 20 m indoor, 80 m outdoor)
         min_depth=0.01,
         max_depth=None,  # evaluation cap (default: max_range)
+        # (lo, hi) degrees: cameras turned that far off the walls / the street, so that two
+        # vanishing points are in view (a stronger field-of-view cue); None: the default views.
+        oblique_deg=None,
     ),
     "folder": dict(
         path="",
@@ -225,6 +228,14 @@ def validate_data_config(config: Any, where: str = "config.data") -> None:
             if e["kind"] == "synthetic":
                 check_number(e, "num_samples", w, 1, integer=True)
                 _shape_list([e["image_size"]], f"{w}.image_size")
+                o = e.get("oblique_deg")
+                if o is not None and not (
+                    len(o) == 2 and all(_positive(x) or x == 0 for x in o) and o[0] <= o[1] < 90
+                ):
+                    raise ValueError(
+                        f"{w}.oblique_deg must be None or (lo, hi) degrees, "
+                        f"0 <= lo <= hi < 90, got {o!r}"
+                    )
     s = config["shape"]
     if s["mode"] not in ("continuous", "buckets", "fixed"):
         raise ValueError(

@@ -101,6 +101,7 @@ def build_source(entry: Mapping[str, Any], seed: int = 0) -> Any:
             min_depth=entry["min_depth"],
             max_depth=entry["max_depth"],
             name=entry["name"],
+            oblique_deg=entry.get("oblique_deg"),
         )
     if kind == "folder":
         folder = readers.FolderDataset(

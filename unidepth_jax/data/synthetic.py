@@ -147,6 +147,7 @@ class SyntheticScenes:
         min_depth: float = 0.01,
         max_depth: float | None = None,
         name: str | None = None,
+        oblique_deg: tuple[float, float] | None = None,
     ) -> None:
         if scene not in SCENES + ("mixed",):
             raise ValueError(f"synthetic scene must be one of {SCENES + ('mixed',)}, not {scene!r}")
@@ -158,6 +159,7 @@ class SyntheticScenes:
         self.seed = int(seed)
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.hfov_deg = tuple(float(x) for x in hfov_deg)
+        self.oblique_deg = _check_oblique(oblique_deg)
         default_range = 20.0 if scene == "indoor" else 80.0
         self.max_range = float(max_range if max_range is not None else default_range)
         self.min_depth = float(min_depth)
@@ -182,9 +184,9 @@ class SyntheticScenes:
         h, w = self.image_size
         K = _random_intrinsics(rng, h, w, self.hfov_deg)
         if kind == "indoor":
-            scene, R, origin = _build_room(rng)
+            scene, R, origin = _build_room(rng, oblique_deg=self.oblique_deg)
         else:
-            scene, R, origin = _build_street(rng)
+            scene, R, origin = _build_street(rng, oblique_deg=self.oblique_deg)
         noise_seed = int(rng.integers(1 << 30))
         rgb, depth = _render(scene, K, R, origin, (h, w), self.max_range, noise_seed)
         rgb = rgb + rng.normal(0.0, 1.5 / 255.0, rgb.shape)
@@ -313,6 +315,22 @@ class SyntheticSequence:
         )
 
 
+def _check_oblique(oblique_deg) -> tuple[float, float] | None:
+    """Validate `oblique_deg`: None, or (lo, hi) degrees with 0 <= lo <= hi < 90."""
+    if oblique_deg is None:
+        return None
+    lo, hi = (float(x) for x in oblique_deg)
+    if not 0.0 <= lo <= hi < 90.0:
+        raise ValueError(f"oblique_deg must be (lo, hi) with 0 <= lo <= hi < 90, got {oblique_deg}")
+    return lo, hi
+
+
+def _oblique_yaw(u: float, axis: float, oblique_deg: tuple[float, float]) -> float:
+    """Yaw `axis` +- a magnitude in `oblique_deg`, from one uniform draw u in [-1, 1]."""
+    lo, hi = oblique_deg
+    return axis + math.copysign(math.radians(lo + abs(u) * (hi - lo)), u)
+
+
 def _random_intrinsics(rng: np.random.Generator, h: int, w: int, hfov_deg) -> np.ndarray:
     hfov = math.radians(rng.uniform(*hfov_deg))
     f = w / 2.0 / math.tan(hfov / 2.0)
@@ -409,18 +427,19 @@ def _furniture(sc: _Scene, rng, kind: str, x: float, z: float, yaw90: bool, mat:
 
 
 def _build_room(
-    rng: np.random.Generator, travel: float = 0.0
+    rng: np.random.Generator, travel: float = 0.0, oblique_deg: tuple[float, float] | None = None
 ) -> tuple[_Scene, np.ndarray, np.ndarray]:
     """A furnished room, its camera-to-world rotation and camera position.
 
-    `travel` > 0 plans a walk forward (sequences) that the furniture keeps clear of. The steps
+    `travel` > 0 plans a walk forward (sequences) that the furniture keeps clear of;
+    `oblique_deg` turns the camera that far off the walls (see `_room_camera`). The steps
     draw from `rng` in this order, which fixes every rendered sample.
     """
     sc = _Scene()
     room = np.array([rng.uniform(3.0, 8.0), rng.uniform(2.4, 3.2), rng.uniform(3.0, 10.0)])
     sc.room = room
     sc.room_mats = _room_materials(sc, rng)
-    R, cam, end = _room_camera(sc, rng, room, travel)
+    R, cam, end = _room_camera(sc, rng, room, travel, oblique_deg)
     _furnish_room(sc, rng, room, cam, end)
     sc.light = np.array([rng.uniform(-0.5, 0.5), 1.0, rng.uniform(-0.5, 0.5)])
     sc.ambient = rng.uniform(0.45, 0.6)
@@ -484,13 +503,20 @@ def _wall_material(sc: _Scene, rng: np.random.Generator, hue: float) -> int:
 
 
 def _room_camera(
-    sc: _Scene, rng: np.random.Generator, room: np.ndarray, travel: float
+    sc: _Scene,
+    rng: np.random.Generator,
+    room: np.ndarray,
+    travel: float,
+    oblique_deg: tuple[float, float] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(rotation, start, end of the walk) of the room's camera; records `sc.path`.
 
     Placed before the furniture, so that the furniture can keep clear of it: standing within
     1.5 m of a wall (or, sometimes, anywhere), looking across the room rather than at a wall
-    close by.
+    close by. By default the yaw is the direction to the room's centre +-35 degrees; with
+    `oblique_deg` = (lo, hi) it is the wall axis nearest that direction turned by lo..hi
+    degrees towards the centre, so that both horizontal wall directions converge in view (two-point
+    perspective, whose vanishing points lie f * tan(yaw) apart: a field-of-view cue).
     """
     if rng.uniform() < 0.75:
         side = int(rng.integers(4))
@@ -508,7 +534,15 @@ def _room_camera(
     cam = np.array([x, rng.uniform(1.0, 1.8), z])
     centre = np.array([room[0] / 2, room[2] / 2])
     to_centre = centre - cam[[0, 2]]
-    yaw = math.atan2(to_centre[0], to_centre[1]) + math.radians(rng.uniform(-35, 35))
+    yaw = math.atan2(to_centre[0], to_centre[1])
+    if oblique_deg is None:
+        yaw += math.radians(rng.uniform(-35, 35))
+    else:
+        # Turned towards the side with more room (the centre's side of the axis), so that
+        # the view crosses the room to a far corner rather than into the wall beside it.
+        axis = round(yaw / (math.pi / 2)) * math.pi / 2
+        u = abs(rng.uniform(-1.0, 1.0))
+        yaw = _oblique_yaw(u if yaw >= axis else -u, axis, oblique_deg)
     pitch, roll = math.radians(rng.uniform(-5.0, 25.0)), math.radians(rng.uniform(-3, 3))
     R = _camera_rotation(yaw, pitch, roll)
     # A camera path (sequences): walk forward, stopping 0.4 m short of the walls.
@@ -633,12 +667,14 @@ def _vehicle(sc: _Scene, rng, x: float, z: float) -> float:
 
 
 def _build_street(
-    rng: np.random.Generator, travel: float = 0.0
+    rng: np.random.Generator, travel: float = 0.0, oblique_deg: tuple[float, float] | None = None
 ) -> tuple[_Scene, np.ndarray, np.ndarray]:
     """A street with buildings, street furniture and traffic, its camera rotation and position.
 
-    `travel` > 0 keeps the camera's lane clear of vehicles for a drive (sequences). The steps
-    draw from `rng` in this order, which fixes every rendered sample.
+    `travel` > 0 keeps the camera's lane clear of vehicles for a drive (sequences). The yaw
+    is +-20 degrees off the street, or with `oblique_deg` = (lo, hi) lo..hi degrees either way
+    (the facades then converge to a second vanishing point). The steps draw from `rng` in
+    this order, which fixes every rendered sample.
     """
     sc = _Scene()
     lanes = int(rng.integers(2, 5))
@@ -654,7 +690,10 @@ def _build_street(
     sc.tyre = sc.material(_PLAIN, (0.05, 0.05, 0.05), period=0.2)
     _add_traffic(sc, rng, half, lane_w, lanes, cam_x, travel)
     _street_light_and_sky(sc, rng)
-    yaw = math.radians(rng.uniform(-20.0, 20.0))
+    if oblique_deg is None:
+        yaw = math.radians(rng.uniform(-20.0, 20.0))
+    else:
+        yaw = _oblique_yaw(rng.uniform(-1.0, 1.0), 0.0, oblique_deg)
     pitch, roll = math.radians(rng.uniform(-5.0, 10.0)), math.radians(rng.uniform(-2, 2))
     R = _camera_rotation(yaw, pitch, roll)
     # Sequences drive along the street (+Z); the camera's lane is kept clear of vehicles.
