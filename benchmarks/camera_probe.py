@@ -38,6 +38,7 @@ Train and val corr show whether a head fits, memorises or generalises the frozen
 
 `--cnn mean|flatten`: a plain strided CNN trained on the images alone (the training stream,
 log-f loss), no UniDepth part: how much of the field of view the pixels give away at all.
+`--cnn vit`: the config's ViT encoder from scratch with the flatten read-out instead.
 `--set key=value` (repeatable) overrides the config, e.g. `data.augment.crop_mode=none`, or
 `--set 'data.datasets.*.oblique_deg=(30,60)'` (every training dataset).
 """
@@ -412,10 +413,24 @@ class _PlainCnn(nn.Module):
         return nn.Dense(2)(nn.relu(nn.Dense(256)(x)) if self.flatten else x)
 
 
-def cnn(
-    config: object, lr: float, steps: int, batch: int, every: int, flatten: bool = False
-) -> None:
-    """Train `_PlainCnn` on the training stream's views, log-f squared error; held-out corr."""
+class _VitReadout(nn.Module):
+    """The config's ViT encoder, its last block's patch tokens read by `_PlainCnn`'s flatten
+    MLP: does the encoder, trained from scratch, find the cue that a CNN finds?"""
+
+    cfg: object
+
+    @nn.compact
+    def __call__(self, x):
+        from unidepth_jax.models.vit import DinoViT
+
+        feats, _ = DinoViT(self.cfg.encoder, name="pixel_encoder")(x)
+        x = feats[-1].reshape(len(x), -1)
+        return nn.Dense(2)(nn.relu(nn.Dense(256)(x)))
+
+
+def cnn(config: object, lr: float, steps: int, batch: int, every: int, kind: str = "mean") -> None:
+    """Train a read-out (`kind`: mean / flatten `_PlainCnn`, or `vit`: `_VitReadout`) on the
+    training stream's views, log-f squared error; held-out corr."""
     import copy
 
     c = copy.deepcopy(config)
@@ -423,7 +438,12 @@ def cnn(
     it = pipeline.make_train_iterator(c.data)
     x_va, k_va = _views(config, "val", 256)
     y_va = np.asarray(_log_focal(k_va, x_va.shape[1:3]))[:, 0]
-    net = _PlainCnn(flatten)
+    if kind == "vit":
+        net = _VitReadout(ModelConfig.from_dict(config.model))
+    elif kind in ("mean", "flatten"):
+        net = _PlainCnn(kind == "flatten")
+    else:
+        raise ValueError(f"--cnn must be mean, flatten or vit, not {kind!r}")
     params = net.init(jax.random.PRNGKey(0), jnp.asarray(x_va[:1]))["params"]
 
     def loss_fn(p, x, K):
@@ -511,7 +531,7 @@ def main() -> None:
     )
     ap.add_argument("--ridge", type=int, default=0, help="train views for the ridge probe")
     ap.add_argument("--head-fit", type=int, default=0, help="train views for --head-fit")
-    ap.add_argument("--cnn", default="", help="a plain CNN on the images alone: mean|flatten")
+    ap.add_argument("--cnn", default="", help="a read-out of the images alone: mean|flatten|vit")
     ap.add_argument("--variants", default="official,linear", help="--head-fit heads")
     ap.add_argument("--set", action="append", default=[], help="config override key=value")
     args = ap.parse_args()
@@ -542,7 +562,7 @@ def main() -> None:
         head_fit(config, args.head_fit, args.variants.split(","), lrs, args.steps, args.batch)
     if args.cnn:
         lr = float(args.lr.split(",")[0])
-        cnn(config, lr, args.steps, args.batch, args.eval_every, args.cnn == "flatten")
+        cnn(config, lr, args.steps, args.batch, args.eval_every, args.cnn)
     if not (args.ckpt or args.overfit or args.stream or args.ridge or args.head_fit or args.cnn):
         ap.error("give --ckpt WORKDIR, --overfit, --stream, --ridge N, --head-fit N or --cnn KIND")
 
