@@ -228,14 +228,12 @@ def validate_data_config(config: Any, where: str = "config.data") -> None:
             if e["kind"] == "synthetic":
                 check_number(e, "num_samples", w, 1, integer=True)
                 _shape_list([e["image_size"]], f"{w}.image_size")
-                o = e.get("oblique_deg")
-                if o is not None and not (
-                    len(o) == 2 and all(_positive(x) or x == 0 for x in o) and o[0] <= o[1] < 90
-                ):
-                    raise ValueError(
-                        f"{w}.oblique_deg must be None or (lo, hi) degrees, "
-                        f"0 <= lo <= hi < 90, got {o!r}"
-                    )
+                from unidepth_jax.data.synthetic import _check_oblique
+
+                try:
+                    _check_oblique(e.get("oblique_deg"))
+                except ValueError as err:
+                    raise ValueError(f"{w}.{err}") from None
     s = config["shape"]
     if s["mode"] not in ("continuous", "buckets", "fixed"):
         raise ValueError(

@@ -319,7 +319,10 @@ def _check_oblique(oblique_deg) -> tuple[float, float] | None:
     """Validate `oblique_deg`: None, or (lo, hi) degrees with 0 <= lo <= hi < 90."""
     if oblique_deg is None:
         return None
-    lo, hi = (float(x) for x in oblique_deg)
+    try:
+        lo, hi = (float(x) for x in oblique_deg)
+    except (TypeError, ValueError):
+        lo = hi = math.nan  # not a pair of numbers: refused below
     if not 0.0 <= lo <= hi < 90.0:
         raise ValueError(f"oblique_deg must be (lo, hi) with 0 <= lo <= hi < 90, got {oblique_deg}")
     return lo, hi
