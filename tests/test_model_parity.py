@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from conftest import PARITY_TOL, load_npz, nhwc, rel_err
 
+from unidepth_jax.config import ModelConfig
 from unidepth_jax.inference import UniDepthV1
 from unidepth_jax.models.unidepth import UniDepthNet
 
@@ -173,3 +174,24 @@ def test_bfloat16_mode_stores_bf16_operands_once(tiny_a):
     for name, v in fn(params, jnp.asarray(rgb), jnp.asarray(K)).items():
         np.testing.assert_array_equal(got[name], np.asarray(v), err_msg=name)
     assert UniDepthV1(cfg, params).params is params  # float32 mode: untouched
+
+
+def test_camera_pos_scale_zero_feeds_the_camera_head_features_alone(tiny_a):
+    """decoder.camera_pos_scale=0 (a from-scratch option) removes the position and level
+    embeddings from the camera head's input and from nowhere else; the default keeps them."""
+    cfg, params = tiny_a
+    x = jnp.asarray(nhwc(load_npz("tiny_a", "ed_b1_56x70.npz")["image"]))
+    dec = dict(params["pixel_decoder"], level_embeds=params["pixel_decoder"]["level_embeds"] + 1)
+    moved = dict(params, pixel_decoder=dec)
+    zero = dataclasses.replace(cfg, decoder=dataclasses.replace(cfg.decoder, camera_pos_scale=0.0))
+    fwd = jax.jit(lambda p, x: UniDepthNet(zero).apply({"params": p}, x))
+    base, z0, z1 = _forward(cfg, params, x), fwd(params, x), fwd(moved, x)
+    assert rel_err(z0["camera_raw"], base["camera_raw"]) > 1e-3  # the scale reaches the head
+    np.testing.assert_array_equal(z0["camera_raw"], z1["camera_raw"])  # no level embedding in
+    # Given the same rays, the depth head still reads the level embeddings.
+    rays = jnp.asarray(base["rays"])
+    with_rays = jax.jit(lambda p: UniDepthNet(zero).apply({"params": p}, x, rays=rays)["depth"])
+    assert rel_err(with_rays(params), with_rays(moved)) > 1e-3
+    for bad in (-1.0, float("nan"), "0"):
+        with pytest.raises(ValueError, match="decoder.camera_pos_scale must be a finite number"):
+            ModelConfig.from_dict({"decoder": {"camera_pos_scale": bad}})

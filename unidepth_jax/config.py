@@ -80,6 +80,12 @@ class DecoderConfig:
     # LayerNorm epsilon inside the upsamplers' ConvNeXt blocks: 1e-5 at the official tip,
     # 1e-6 in the very first release (docs/official_behaviour.md §10).
     upsampler_ln_eps: float = 1e-5
+    # Scale of the sine position + level embeddings that the camera head adds to the level
+    # features. 1 is the official model. A network trained from scratch has features that
+    # vary little across images next to these unit-scale embeddings, and its camera head
+    # then learns one camera for every image (README, "Learning the camera on a laptop");
+    # 0 feeds the head the features alone. The depth head's embeddings are unaffected.
+    camera_pos_scale: float = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -346,10 +352,13 @@ def _check_field_types(cfg: ModelConfig) -> None:
                 where = f"{part}.{name}" if part else name
                 raise ValueError(f"{where} must be {kind} >= {low}, got {v!r}")
     e = cfg.encoder
-    for name in ("mlp_ratio", "interpolate_offset"):
-        v = getattr(e, name)
+    for where, v in (
+        ("encoder.mlp_ratio", e.mlp_ratio),
+        ("encoder.interpolate_offset", e.interpolate_offset),
+        ("decoder.camera_pos_scale", cfg.decoder.camera_pos_scale),
+    ):
         if isinstance(v, bool) or not isinstance(v, int | float) or not (0 <= v < float("inf")):
-            raise ValueError(f"encoder.{name} must be a finite number >= 0, got {v!r}")
+            raise ValueError(f"{where} must be a finite number >= 0, got {v!r}")
     if e.kind == "vit" and (e.mlp_ratio <= 0 or e.img_size < e.patch_size):
         raise ValueError(
             f"encoder.mlp_ratio must be > 0 and img_size >= patch_size, got mlp_ratio="

@@ -82,8 +82,11 @@ class Decoder(nn.Module):
         pe = geometry.sine_position_encoding(grid[0], grid[1], d // 2).reshape(n, d)
         pos = jnp.broadcast_to(jnp.tile(jnp.asarray(pe), (len(ranges), 1))[None], lvl.shape)
 
+        cam_pos = pos + lvl
+        if cfg.camera_pos_scale != 1.0:  # a from-scratch option; 1.0 is the official graph
+            cam_pos = cam_pos * cfg.camera_pos_scale
         raw = CameraHead(d, cfg.num_heads, cfg.expansion, policy=policy, name="camera_layer")(
-            jnp.concatenate(features, axis=1), toks, pos + lvl
+            jnp.concatenate(features, axis=1), toks, cam_pos
         )
         K = intrinsics_from_raw(raw, hw)
         rays_pred, angles_pred = geometry.generate_rays(K, hw)
