@@ -22,8 +22,8 @@ layer and the adapters that feed it; the encoder stays at its random init). Ever
 `--eval-every` steps: held-out corr(log f), ARel_C and ARel_C0. `--loss logf` fits the log
 focal lengths directly (squared error of the head's raw outputs) instead of the ray loss.
 A head on frozen random features that generalises while the whole network does not points at
-the encoder's training, not at the cue. `--camera-pos S` multiplies the camera head's
-position/level-embedding input by S (0: the head sees the features alone).
+the encoder's training, not at the cue. `--set model.decoder.camera_pos_scale=S` multiplies
+the camera head's position/level-embedding input by S (0: the head sees the features alone).
 
 `--ridge N`: ridge regression (lambda picked on a fifth of the training views) from the camera
 head's inputs at init (the adapted level features and class tokens, flattened) on N augmented
@@ -148,29 +148,10 @@ def stream(
     limit: int,
     loss: str,
     adapter_scale: float = 1.0,
-    camera_pos: float = 1.0,
 ) -> None:
     """Fit the camera loss on the training stream; print held-out camera metrics."""
     for which in train:
-        with _scaled_camera_pos(camera_pos):
-            _stream_one(config, which, lr, steps, every, limit, loss, adapter_scale)
-
-
-def _scaled_camera_pos(scale: float):
-    """A context in which the camera head's `pos` input (position + level embeddings) is
-    multiplied by `scale` wherever the network is traced (training step and `infer`)."""
-    import contextlib
-
-    if scale == 1.0:
-        return contextlib.nullcontext()
-
-    def scaled(next_fun, args, kwargs, context):
-        if context.module.name == "camera_layer" and context.method_name == "__call__":
-            features, tokens, pos = args
-            args = (features, tokens, pos * scale)
-        return next_fun(*args, **kwargs)
-
-    return nn.intercept_methods(scaled)
+        _stream_one(config, which, lr, steps, every, limit, loss, adapter_scale)
 
 
 def _stream_one(
@@ -549,9 +530,6 @@ def main() -> None:
     ap.add_argument(
         "--adapter-scale", type=float, default=1.0, help="--stream: input_adapter init x this"
     )
-    ap.add_argument(
-        "--camera-pos", type=float, default=1.0, help="--stream: camera head's pos input x this"
-    )
     ap.add_argument("--ridge", type=int, default=0, help="train views for the ridge probe")
     ap.add_argument("--head-fit", type=int, default=0, help="train views for --head-fit")
     ap.add_argument("--cnn", default="", help="a read-out of the images alone: mean|flatten|vit")
@@ -576,7 +554,6 @@ def main() -> None:
             args.limit,
             args.loss,
             args.adapter_scale,
-            args.camera_pos,
         )
     if args.ridge:
         for pooled in (False, True):
