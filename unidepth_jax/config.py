@@ -83,7 +83,7 @@ class DecoderConfig:
     # Scale of the sine position + level embeddings that the camera head adds to the level
     # features. 1 is the official model. A network trained from scratch has features that
     # vary little across images next to these unit-scale embeddings, and its camera head
-    # then learns one camera for every image (README, "Learning the camera on a laptop");
+    # then learns one camera for every image (docs/camera_learning.md);
     # 0 feeds the head the features alone. The depth head's embeddings are unaffected.
     camera_pos_scale: float = 1.0
 
