@@ -402,12 +402,17 @@ def _depthwise_bwd(res, g):
     # d/dx of a correlation is the correlation of g with the flipped kernel.
     dx = _shift_sum(g, kernel[::-1, ::-1].astype(jnp.float32))
     xp = jnp.pad(x.astype(jnp.float32), ((0, 0), (p, p), (p, p), (0, 0)))
-    taps = [
-        jnp.sum(xp[:, i : i + h, j : j + w, :] * g, axis=(0, 1, 2))
-        for i in range(k)
-        for j in range(k)
-    ]
-    dk = jnp.stack(taps).reshape(kernel.shape)
+    b, c = xp.shape[0], xp.shape[3]
+
+    # One loop over the k*k taps rather than k*k unrolled reductions: XLA:CPU compiles one
+    # reduction body instead of 49 distinct kernels per layer (the tiny config's train step:
+    # 86 -> 65 s of compile), and each tap still reads x and g once.
+    def tap(ij: jax.Array) -> jax.Array:
+        window = lax.dynamic_slice(xp, (0, ij[0], ij[1], 0), (b, h, w, c))
+        return jnp.sum(window * g, axis=(0, 1, 2))
+
+    taps = jnp.asarray([(i, j) for i in range(k) for j in range(k)], jnp.int32)
+    dk = lax.map(tap, taps).reshape(kernel.shape)
     return dx.astype(x.dtype), dk.astype(kernel.dtype)
 
 
