@@ -27,6 +27,7 @@ from unidepth_jax.train.step import (
     BATCH_KEYS,
     combine_losses,
     init_state,
+    micro_batch_size,
     step_settings,
     train_step,
 )
@@ -242,6 +243,22 @@ def test_gradient_accumulation_matches_full_batch(setup):
     assert float(ma["grad_norm"]) == pytest.approx(float(mf["grad_norm"]), rel=1e-4)
     for a, b in zip(jax.tree.leaves(full.params), jax.tree.leaves(two.params)):
         np.testing.assert_allclose(a, b, atol=1e-7, rtol=1e-5)
+
+
+def test_micro_batches_that_split_view_pairs_are_refused(setup):
+    """A micro-batch must hold whole samples and split over the devices; else a named error."""
+    cfg, params, c, batches, tx, tc, _ = setup
+    assert micro_batch_size(16, 2, n_devices=8) == 8
+    assert micro_batch_size(3, 3, views_per_sample=1) == 1  # no invariance loss: any size
+    with pytest.raises(ValueError, match="not whole samples of 2 views.*grad_accum_steps"):
+        micro_batch_size(8, 8)
+    with pytest.raises(ValueError, match="does not split over 8 devices"):
+        micro_batch_size(8, 2, n_devices=8)
+    # The step itself refuses at trace time, before XLA sees a shape that splits the pairs.
+    n = batches[0]["image"].shape[0]
+    odd = functools.partial(train_step, cfg=cfg, tx=tx, train_config=tc | {"grad_accum_steps": n})
+    with pytest.raises(ValueError, match="micro-batches of 1 images.*--config.grad_accum_steps"):
+        jax.eval_shape(odd, init_state(params, tx, jax.random.PRNGKey(0)), batches[0])
 
 
 SHARDED_SCRIPT = textwrap.dedent(

@@ -125,6 +125,34 @@ def combine_losses(
     return total, terms
 
 
+def micro_batch_size(
+    images: int, grad_accum_steps: int, n_devices: int = 1, views_per_sample: int = 2
+) -> int:
+    """Images per micro-batch; ValueError naming the knobs when a step's batch cannot split.
+
+    Each micro-batch must hold whole samples (the invariance loss pairs the views of a sample,
+    rows 2p and 2p+1) and split evenly over the devices (a smaller one would be resharded
+    inside the accumulation scan).
+    """
+    n_acc = int(grad_accum_steps)
+    micro = images // n_acc
+    fix = (
+        "lower --config.grad_accum_steps (benchmarks/train_step.py: --accum) or raise "
+        "--config.data.global_batch_size (benchmarks/train_step.py: --per-device)"
+    )
+    if images % n_acc or micro % views_per_sample:
+        raise ValueError(
+            f"{images} images per step in {n_acc} accumulation steps leave micro-batches of "
+            f"{images / n_acc:g} images, not whole samples of {views_per_sample} views: {fix}"
+        )
+    if micro % n_devices:
+        raise ValueError(
+            f"a micro-batch of {micro} images ({images} / {n_acc} accumulation steps) does not "
+            f"split over {n_devices} devices: {fix}"
+        )
+    return micro
+
+
 def _split_micro(batch: Mapping[str, jax.Array], n: int) -> dict[str, jax.Array]:
     """(B, ...) -> (n, B/n, ...) keeping the two views of a sample in the same micro-batch."""
     return {k: v.reshape(n, v.shape[0] // n, *v.shape[1:]) for k, v in batch.items()}
@@ -144,6 +172,10 @@ def train_step(
     dtype = jnp.bfloat16 if train_config["compute_dtype"] == "bfloat16" else jnp.float32
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
     n_acc = train_config["grad_accum_steps"]
+    # Static shapes: a batch that cannot split fails here, at trace time, with the knobs named
+    # (not as a shape error deep inside the loss's vmap).
+    views = 2 if loss_config["invariance_weight"] > 0 else 1
+    micro_batch_size(batch["image"].shape[0], n_acc, views_per_sample=views)
     if n_acc == 1:
         (loss, terms), grads = grad_fn(state.params, batch, cfg, loss_config, dtype)
     else:

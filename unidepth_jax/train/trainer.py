@@ -26,7 +26,7 @@ from unidepth_jax.inference import UniDepthV1
 from unidepth_jax.models.unidepth import init_params
 from unidepth_jax.train import checkpoint as ckpt
 from unidepth_jax.train import memory, optim, sharding
-from unidepth_jax.train.step import TrainState, init_state
+from unidepth_jax.train.step import TrainState, init_state, micro_batch_size
 from unidepth_jax.train.writer import MetricWriter
 
 log = logging.getLogger("unidepth_jax.train")
@@ -200,13 +200,7 @@ def train_and_evaluate(
     images_per_step = config.data.global_batch_size * config.data.num_copies
     if images_per_step % n_dev:
         raise ValueError(f"{images_per_step} images per step do not split over {n_dev} devices")
-    micro = images_per_step // int(config.grad_accum_steps)
-    if images_per_step % int(config.grad_accum_steps) or micro % n_dev:
-        # A micro-batch smaller than the mesh would be resharded inside the step's scan.
-        raise ValueError(
-            f"a micro-batch of {images_per_step} / {config.grad_accum_steps} accumulation steps "
-            f"does not split over {n_dev} devices: lower --config.grad_accum_steps"
-        )
+    micro_batch_size(images_per_step, config.grad_accum_steps, n_dev, int(config.data.num_copies))
     # The step as the preflight and benchmarks/train_step.py compile it (same options).
     built = memory.build_step(config, mesh)
     jitted_step, tx, abstract_state, state_shardings = built
