@@ -89,10 +89,29 @@ def test_banded_resampling_equals_dense(n_in, n_out, kind):
         np.add.at(rebuilt, (np.arange(n_out), idx[:, t]), band[:, t])
     np.testing.assert_array_equal(rebuilt, w)
     x = jnp.asarray(np.random.default_rng(0).standard_normal((2, n_in, 5, 3)), jnp.float32)
-    eye = np.eye(5)
-    dense = geometry.apply_separable(x, w, eye, banded=False)
-    banded = geometry.apply_separable(x, w, eye, banded=True)
+    # Both forms directly: apply_separable may choose dense for a wide band (use_band).
+    dense = geometry._apply_dense(x, w, 1)
+    banded = geometry._apply_banded(x, w, 1)
     np.testing.assert_allclose(banded, dense, rtol=1e-5, atol=1e-6)
+
+
+def test_wide_bands_resample_dense_photo_sized_inputs_banded():
+    """apply_separable(banded=True) gathers short bands and photo-sized inputs only."""
+
+    def program(n_in: int, n_out: int) -> str:
+        x = jnp.zeros((1, n_in, 3, 1), jnp.float32)
+        w = geometry.linear_weights(n_in, n_out, True)
+        # The printed jaxpr, nested jits (jnp.take's) included.
+        return str(jax.make_jaxpr(lambda v: geometry.apply_separable(v, w, np.eye(3), True))(x))
+
+    # 480 -> 462 (3 taps): banded; the rays' 462 -> 33 and 462 -> 132 (28 and 7 taps): one
+    # dense contraction; a photo's 3000 -> 462 (13 taps over a long axis): banded again.
+    cases = {(480, 462): True, (462, 33): False, (462, 132): False, (3000, 462): True}
+    for (n_in, n_out), banded in cases.items():
+        w = geometry.linear_weights(n_in, n_out, True)
+        assert geometry.use_band(w) == banded, (n_in, n_out)
+        text = program(n_in, n_out)
+        assert ("gather" in text) == banded and ("dot_general" in text) != banded, text
 
 
 def _has_block_scan(jaxpr, depth: int) -> bool:

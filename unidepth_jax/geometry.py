@@ -112,6 +112,21 @@ def band_of(weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return _band(weights.tobytes(), weights.shape)
 
 
+# When the banded form pays. XLA:CPU compiles every tap's gather as its own kernel, so a wide
+# band (the rays' 14x antialiased downsample has ~29 taps) costs seconds of compile and runs
+# no faster than one dense contraction over a short input axis (ViT-L infer compile 12.0 ->
+# 9.4 s at the same speed with dense beyond 4 taps, benchmarks/infer_cpu.py). A long input
+# axis (a photo-sized input) keeps the band: there dense would do n_in / taps times the work.
+BANDED_MAX_TAPS = 4
+BANDED_MIN_INPUT_PER_TAP = 100
+
+
+def use_band(weights: np.ndarray) -> bool:
+    """Whether `apply_separable(banded=True)` gathers the band of these (n_out, n_in) weights."""
+    taps, n_in = band_of(weights)[0].shape[1], weights.shape[1]
+    return taps < n_in and (taps <= BANDED_MAX_TAPS or n_in >= BANDED_MIN_INPUT_PER_TAP * taps)
+
+
 def _apply_banded(x: jax.Array, w: np.ndarray, axis: int) -> jax.Array:
     idx, band = band_of(w)
     shape = [1] * x.ndim
@@ -134,15 +149,16 @@ def apply_separable(
     """Resample the two spatial axes of NHWC `x` with (h_out, H) and (w_out, W) matrices.
 
     `banded=True` computes each output from only its row's non-zero taps (gathers and
-    multiply-adds: 2-20 taps instead of H or W); otherwise dense contractions (the form for
-    matrix units, e.g. TPU). Same weights either way; identity axes are skipped.
+    multiply-adds) where `use_band` says that pays; otherwise, and always with
+    `banded=False`, dense contractions (the form for matrix units, e.g. TPU). Same weights
+    either way; identity axes are skipped.
     """
     dtype = x.dtype if jnp.issubdtype(x.dtype, jnp.floating) else jnp.float32
     x = x.astype(dtype)
     for axis, w in ((1, weights_h), (2, weights_w)):
         if w.shape[0] == w.shape[1] and np.array_equal(w, np.eye(w.shape[0])):
             continue
-        if banded and band_of(w)[0].shape[1] < w.shape[1]:
+        if banded and use_band(w):
             x = _apply_banded(x, w, axis)
         else:
             x = _apply_dense(x, w, axis)
