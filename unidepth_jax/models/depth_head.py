@@ -5,6 +5,7 @@ from __future__ import annotations
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from unidepth_jax import geometry
 from unidepth_jax.config import DecoderConfig
@@ -31,8 +32,9 @@ class SHEmbedding(nn.Module):
     policy: Policy = Policy()
 
     @nn.compact
-    def __call__(self, rays: jax.Array) -> jax.Array:
-        sh = geometry.spherical_harmonics(rays, self.degree)
+    def __call__(self, rays: jax.Array, harmonics: jax.Array | None = None) -> jax.Array:
+        """`harmonics`: the rays' SH when the caller computed them (several embeddings at once)."""
+        sh = geometry.spherical_harmonics(rays, self.degree) if harmonics is None else harmonics
         x = LayerNorm(epsilon=1e-5, name="norm")(sh)
         x = gelu(self.policy.dense(int(sh.shape[-1] * self.expansion), name="proj1")(x))
         return self.policy.dense(self.out_dim, name="proj2")(x)
@@ -62,13 +64,20 @@ class DepthHead(nn.Module):
         d, heads, e = cfg.hidden_dim, cfg.num_heads, cfg.expansion
         h, w = grid
         b = rays.shape[0]
-        emb = []
-        for s, name in ((1, "project_rays16"), (2, "project_rays8"), (4, "project_rays4")):
-            r = geometry.resize_bilinear(rays, (s * h, s * w), antialias=True, banded=policy.banded)
-            r = geometry.normalize(r)
-            she = SHEmbedding(d // s, expansion=e, policy=policy, name=name)
-            emb.append(she(r.reshape(b, -1, 3)))
-        e16, e8, e4 = emb
+        levels = ((1, "project_rays16"), (2, "project_rays8"), (4, "project_rays4"))
+        r = [
+            geometry.resize_bilinear(rays, (s * h, s * w), antialias=True, banded=policy.banded)
+            for s, _ in levels
+        ]
+        r = [geometry.normalize(v).reshape(b, -1, 3) for v in r]
+        # The three levels' harmonics in one pass: XLA compiles each distinct fusion on its own,
+        # and one SH graph instead of three is ~5 % fewer kernels in the whole ViT-S infer.
+        sh = geometry.spherical_harmonics(jnp.concatenate(r, axis=1), SHEmbedding.degree)
+        sh = jnp.split(sh, np.cumsum([v.shape[1] for v in r])[:-1], axis=1)
+        e16, e8, e4 = (
+            SHEmbedding(d // s, expansion=e, policy=policy, name=name)(v, x)
+            for (s, name), v, x in zip(levels, r, sh)
+        )
 
         z = policy.dense(d, name="features_channel_cat")(jnp.concatenate(features, axis=-1))
         z = PreNormMlp(2, policy=policy, name="to_latents")(z)
