@@ -1,6 +1,7 @@
 """Compile time, step time, images/s and compiled memory per device of one train step.
 
-    python benchmarks/train_step.py --config configs/vit_s.py --shape 462,616 --per-device 2
+    python benchmarks/train_step.py --config configs/vit_s.py --shape 462,616 --per-device 2 \\
+        --accum 1
     python benchmarks/train_step.py --config configs/vit_l.py --devices 8 --fsdp 8 \\
         --per-device 1 --remat none,attention,blocks --no-run      # memory only, forced CPUs
     python benchmarks/train_step.py --config configs/vit_l.py --remat blocks --scan 0,1 --no-run
@@ -8,9 +9,11 @@
 `--devices N` forces N host-platform CPU devices (set before jax starts), so the per-device
 memory of a data x FSDP mesh can be read on one machine; `--no-run` only compiles (abstract
 inputs, nothing allocated). Per-device batch = images per device per step (2 views per
-sample). With `--run` (default) the step also runs `--steps` times on random data and prints
-median step time, images/s and, with `--peak-tflops`, the model FLOPs utilisation (from XLA's
-cost analysis of the partitioned program).
+sample), split into the config's `grad_accum_steps` micro-batches (`--accum` overrides it);
+each micro-batch must hold whole samples. With `--run` (default) the step also runs
+`--steps` times on random data and prints median step time, images/s and, with
+`--peak-tflops`, the model FLOPs utilisation (from XLA's cost analysis of the partitioned
+program).
 """
 
 from __future__ import annotations
