@@ -365,17 +365,24 @@ def depthwise_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array, policy: Pol
 
 
 def _shift_sum(x: jax.Array, kernel: jax.Array) -> jax.Array:
-    """sum_ij pad(x)[:, i:i+h, j:j+w] * kernel[i, j]: k*k multiply-adds in one fused loop."""
+    """sum_ij pad(x)[:, i:i+h, j:j+w] * kernel[i, j]: a loop over the k kernel rows, each
+    row's k multiply-adds fused."""
     k = kernel.shape[0]
     p = k // 2
     h, w = x.shape[1:3]
     xp = jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0)))
-    out = xp[:, :h, :w, :] * kernel[0, 0]
-    for i in range(k):
+
+    # A loop rather than k*k unrolled taps: XLA:CPU split the unrolled form into ~22 kernels
+    # per layer (slices and full-size broadcasts of single taps), each compiled on its own;
+    # one row body compiles once. Same sums in the same order (rows outer, columns inner).
+    def row(i: jax.Array, out: jax.Array) -> jax.Array:
+        rows = lax.dynamic_slice_in_dim(xp, i, h, axis=1)
+        taps = lax.dynamic_index_in_dim(kernel, i, axis=0, keepdims=False)
         for j in range(k):
-            if i or j:
-                out = out + xp[:, i : i + h, j : j + w, :] * kernel[i, j]
-    return out
+            out = out + rows[:, :, j : j + w, :] * taps[j]
+        return out
+
+    return lax.fori_loop(0, k, row, jnp.zeros(x.shape, jnp.result_type(x, kernel)))
 
 
 @jax.custom_vjp
