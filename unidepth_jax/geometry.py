@@ -113,10 +113,10 @@ def band_of(weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 # When the banded form pays. XLA:CPU compiles every tap's gather as its own kernel, so a wide
-# band (the rays' 14x antialiased downsample has ~29 taps) costs seconds of compile and runs
-# no faster than one dense contraction over a short input axis (ViT-L infer compile 12.0 ->
-# 9.4 s at the same speed with dense beyond 4 taps, benchmarks/infer_cpu.py). A long input
-# axis (a photo-sized input) keeps the band: there dense would do n_in / taps times the work.
+# band (the rays' 14x antialiased downsample has 28 taps) costs seconds of compile and runs
+# no faster than one dense contraction over a short input axis (README, "Cold compiles"). A
+# long input axis (a photo-sized input) keeps the band: there dense would do n_in / taps
+# times the work.
 BANDED_MAX_TAPS = 4
 BANDED_MIN_INPUT_PER_TAP = 100
 

@@ -412,8 +412,8 @@ def _depthwise_bwd(res, g):
     b, c = xp.shape[0], xp.shape[3]
 
     # One loop over the k*k taps rather than k*k unrolled reductions: XLA:CPU compiles one
-    # reduction body instead of 49 distinct kernels per layer (the tiny config's train step:
-    # 86 -> 65 s of compile), and each tap still reads x and g once.
+    # reduction body instead of 49 distinct kernels per layer (README, "Cold compiles"), and
+    # each tap still reads x and g once.
     def tap(ij: jax.Array) -> jax.Array:
         window = lax.dynamic_slice(xp, (0, ij[0], ij[1], 0), (b, h, w, c))
         return jnp.sum(window * g, axis=(0, 1, 2))
