@@ -21,12 +21,14 @@ from flax import traverse_util
 from unidepth_jax import checkpoints, geometry, losses
 from unidepth_jax.config import ModelConfig, load_experiment
 from unidepth_jax.data import pipeline
+from unidepth_jax.models.unidepth import UniDepthNet
 from unidepth_jax.train import checkpoint as ckpt
 from unidepth_jax.train import optim
 from unidepth_jax.train.step import (
     BATCH_KEYS,
     combine_losses,
     init_state,
+    loss_fn,
     micro_batch_size,
     step_settings,
     train_step,
@@ -196,6 +198,27 @@ def test_bf16_train_step_within_band_of_float32(setup):
     assert upd_rel < 5e-2
 
 
+def test_given_camera_oracle_conditions_depth_on_gt_rays(setup):
+    """loss.depth_camera="gt" (the ablation's oracle) feeds the GT rays to the depth module;
+    the camera loss still scores the head's own prediction; a bad value names the knob."""
+    cfg, params, _, batches, _, tc, _ = setup
+    b = {k: jnp.asarray(v) for k, v in batches[0].items()}
+    lc = tc["loss"]
+    assert lc["depth_camera"] == "predicted"  # the official training by default
+    _, pred = loss_fn(params, b, cfg, lc)
+    _, oracle = loss_fn(params, b, cfg, lc | {"depth_camera": "gt"})
+    gt_rays, _ = geometry.generate_rays(b["K"], b["image"].shape[1:3])
+    out = UniDepthNet(cfg).apply({"params": params}, b["image"], gt_rays)
+    _, want = combine_losses(out, b, lc, cfg.feature_stride)
+    for k in ("depth", "camera", "invariance"):
+        assert float(oracle[k]) == pytest.approx(float(want[k]), rel=1e-6), k
+    assert float(oracle["depth"]) != pytest.approx(float(pred["depth"]), rel=1e-3)
+    # The camera term is the head's prediction against GT either way.
+    assert float(oracle["camera"]) == pytest.approx(float(pred["camera"]), rel=1e-6)
+    with pytest.raises(ValueError, match="loss.depth_camera"):
+        loss_fn(params, b, cfg, lc | {"depth_camera": "known"})
+
+
 def test_loss_config_switches(setup):
     """loss.official=True trains on the official broadcast forms; loss.invariance_stride=14
     is the official hard-coded stride (wrong for ConvNeXt's 16, which is the default)."""
@@ -272,6 +295,7 @@ SHARDED_SCRIPT = textwrap.dedent(
     import optax
     from unidepth_jax import checkpoints
     from unidepth_jax.data import pipeline
+from unidepth_jax.models.unidepth import UniDepthNet
     from unidepth_jax.train import sharding
     from unidepth_jax.train.step import BATCH_KEYS, init_state, step_settings, train_step
 

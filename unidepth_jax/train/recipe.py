@@ -66,6 +66,9 @@ def official_recipe() -> ml_collections.ConfigDict:
     # were trained); the default is the intended per-sample forms (README, "Losses").
     # invariance_stride: 0 = the encoder's feature stride (14 ViT, 16 ConvNeXt); the official
     # code hard-codes 14, wrong for ConvNeXt (a fixed bug; set 14 to reproduce it).
+    # depth_camera: the camera whose rays condition the depth module in training and in the
+    # trainer's evals. "predicted" is the official training; "gt" is the given-camera oracle
+    # (benchmarks/train_ablation.py), the camera head still trained by its own loss.
     c.loss = dict(
         depth_weight=1.0,
         camera_weight=0.25,
@@ -73,6 +76,7 @@ def official_recipe() -> ml_collections.ConfigDict:
         silog_integrated=0.15,
         official=False,
         invariance_stride=0,
+        depth_camera="predicted",
     )
     # EMA every 10 steps, a copy of the live weights for the first warmup_updates + 2 = 7502
     # updates (docs/official_behaviour.md §6.3).

@@ -78,8 +78,27 @@ def loss_fn(
     if compute_dtype != jnp.float32:
         # Mixed precision: bf16 matmul operands, float32 params, activations and losses.
         cfg = dataclasses.replace(cfg, matmul_dtype="bfloat16")
-    out = UniDepthNet(cfg).apply({"params": params}, batch["image"])
+    rays = None
+    if depth_camera(loss_config) == "gt":
+        # The "given camera" oracle: depth conditioned on the GT rays; the camera head still
+        # learns from its own loss (its rays are the output, not the condition).
+        rays = geometry.generate_rays(batch["K"], batch["image"].shape[1:3])[0]
+    out = UniDepthNet(cfg).apply({"params": params}, batch["image"], rays)
     return combine_losses(out, batch, loss_config, cfg.feature_stride)
+
+
+DEPTH_CAMERAS = ("predicted", "gt")
+
+
+def depth_camera(loss_config: Mapping[str, Any]) -> str:
+    """Which camera's rays condition the depth in training: `loss.depth_camera`, checked."""
+    kind = loss_config.get("depth_camera", "predicted")
+    if kind not in DEPTH_CAMERAS:
+        raise ValueError(
+            f"--config.loss.depth_camera must be one of {DEPTH_CAMERAS}, got {kind!r}: "
+            "'predicted' is the official training, 'gt' the given-camera oracle"
+        )
+    return kind
 
 
 def combine_losses(

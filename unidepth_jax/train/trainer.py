@@ -26,7 +26,7 @@ from unidepth_jax.inference import UniDepthV1
 from unidepth_jax.models.unidepth import init_params
 from unidepth_jax.train import checkpoint as ckpt
 from unidepth_jax.train import memory, optim, sharding
-from unidepth_jax.train.step import TrainState, init_state, micro_batch_size
+from unidepth_jax.train.step import TrainState, depth_camera, init_state, micro_batch_size
 from unidepth_jax.train.writer import MetricWriter
 
 log = logging.getLogger("unidepth_jax.train")
@@ -150,14 +150,23 @@ def evaluate(
     cfg: ModelConfig,
     num_images: int,
     batch_size: int,
+    camera: str = "predicted",
 ) -> dict[str, float]:
-    """Universal-setting depth and camera metrics (predicted camera) of `params` over the
-    first `num_images` of each source, by `evaluation.evaluate_source` (as evaluate.py)."""
+    """Depth and camera metrics of `params` over the first `num_images` of each source, by
+    `evaluation.evaluate_source` (as evaluate.py); depth with the `camera` ("predicted": the
+    universal setting, "gt": the given-camera oracle's)."""
     model = UniDepthV1(cfg, params)  # infers through the cached, jitted build_infer_fn
     out: dict[str, float] = {}
     for name, src in sources.items():
         agg, _ = evaluation.evaluate_source(
-            model, src, name, limit=num_images, batch_size=batch_size, points=False, progress=False
+            model,
+            src,
+            name,
+            camera=camera,
+            limit=num_images,
+            batch_size=batch_size,
+            points=False,
+            progress=False,
         )
         out.update({f"{name}/{k}": v for k, v in agg.items()})
     if sources:
@@ -201,6 +210,7 @@ def train_and_evaluate(
     if images_per_step % n_dev:
         raise ValueError(f"{images_per_step} images per step do not split over {n_dev} devices")
     micro_batch_size(images_per_step, config.grad_accum_steps, n_dev, int(config.data.num_copies))
+    depth_camera(config.loss)  # a bad value fails here, before anything compiles
     # The step as the preflight and benchmarks/train_step.py compile it (same options).
     built = memory.build_step(config, mesh)
     jitted_step, tx, abstract_state, state_shardings = built
@@ -266,7 +276,14 @@ def train_and_evaluate(
 
     def run_eval(at_step: int) -> None:
         params = state.ema_params if config.get("eval_ema", True) else state.params
-        ev = evaluate(params, eval_sources, cfg, config.eval_images, config.eval_batch_size)
+        ev = evaluate(
+            params,
+            eval_sources,
+            cfg,
+            config.eval_images,
+            config.eval_batch_size,
+            camera=depth_camera(config.loss),
+        )
         writer.write(at_step, ev, prefix="eval")
         if is_main:
             tqdm.write(
