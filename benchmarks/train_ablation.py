@@ -11,8 +11,8 @@ initialisation only: the training stream and the held-out scenes (both keyed by
 `data.seed`) are the same in every run, so the spread is the initialisation's.
 Prints held-out SI_log, delta1, ARel, camera ARel and the best constant camera's ARel at step
 0 and at the end as mean +- std over the seeds (a difference is one only beyond that
-spread), throughput and peak RSS, and
-writes OUT/curves.png (training loss and held-out metrics against steps, seed means).
+spread), throughput and peak RSS, and writes OUT/curves.png (training loss and held-out
+metrics against steps, seed means).
 """
 
 from __future__ import annotations

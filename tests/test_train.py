@@ -295,7 +295,6 @@ SHARDED_SCRIPT = textwrap.dedent(
     import optax
     from unidepth_jax import checkpoints
     from unidepth_jax.data import pipeline
-from unidepth_jax.models.unidepth import UniDepthNet
     from unidepth_jax.train import sharding
     from unidepth_jax.train.step import BATCH_KEYS, init_state, step_settings, train_step
 
