@@ -20,6 +20,8 @@ FORCED = {
     "gpu": dict(kernels="gpu"),
     "tpu": dict(kernels="tpu"),
     "cpu_head_loop": dict(policy=layers.Policy(head_loop_min_logits=0)),
+    # The depthwise 7x7 as one fusion of its 49 taps, which by default only large maps take.
+    "cpu_depthwise_taps": dict(policy=layers.Policy(depthwise_taps_min_positions=0)),
     # The ViT blocks as one lax.scan over the stacked blocks_i params.
     "scan_blocks": dict(scan_blocks=True),
 }
@@ -169,13 +171,14 @@ def test_remat_keeps_official_gradients(tiny_a, grad_case, remat, scan):
     assert errs[worst] < 1e-4
 
 
-def test_depthwise_custom_vjp_equals_autodiff():
+@pytest.mark.parametrize("taps", [False, True])
+def test_depthwise_custom_vjp_equals_autodiff(taps):
     """The depthwise kernel's hand-written backward equals autodiff of its forward."""
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.standard_normal((2, 9, 11, 5)), jnp.float32)
     kernel = jnp.asarray(rng.standard_normal((7, 7, 5)), jnp.float32)
     g = jnp.asarray(rng.standard_normal((2, 9, 11, 5)), jnp.float32)
-    _, vjp_ours = jax.vjp(layers._depthwise_shifts, x, kernel)
+    _, vjp_ours = jax.vjp(lambda a, b: layers._depthwise_shifts(a, b, taps), x, kernel)
     _, vjp_auto = jax.vjp(layers._shift_sum, x, kernel)
     for ours, auto in zip(vjp_ours(g), vjp_auto(g)):
         np.testing.assert_allclose(ours, auto, rtol=1e-5, atol=1e-5)
@@ -188,4 +191,18 @@ def test_depthwise_custom_vjp_equals_autodiff():
         dimension_numbers=("NHWC", "HWIO", "NHWC"),
         feature_group_count=5,
     )
-    np.testing.assert_allclose(layers._depthwise_shifts(x, kernel), ref, rtol=1e-5, atol=1e-5)
+    out = layers._depthwise_shifts(x, kernel, taps)
+    np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-5)
+
+
+def test_depthwise_taps_only_on_large_maps():
+    """The default CPU policy sums the 49 taps in one fusion from 128x128 positions up."""
+    kernel, bias = jnp.ones((7, 7, 1, 2)), jnp.zeros((2,))
+
+    def uses_taps(h: int, w: int) -> bool:
+        fn = lambda x: layers.depthwise_conv(x, kernel, bias, layers.Policy())  # noqa: E731
+        jaxpr = jax.make_jaxpr(fn)(jnp.zeros((1, h, w, 2)))
+        return "reduce_precision" in str(jaxpr)
+
+    assert uses_taps(128, 128) and uses_taps(132, 176)
+    assert not uses_taps(127, 128) and not uses_taps(66, 88)

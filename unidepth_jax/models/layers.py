@@ -62,6 +62,9 @@ class Policy:
     # "head_loop" runs heads one at a time only above this many logits per head.
     head_loop_min_logits: int = 256 * 256
     depthwise: str = "shifts"
+    # "shifts" sums the 49 taps in one fusion on maps of at least this many positions
+    # (below it, a loop over the kernel rows; see `_depthwise_shifts`).
+    depthwise_taps_min_positions: int = 128 * 128
     resample: str = "banded"
     remat: str = "none"
     # Run the ViT's identical blocks as one lax.scan (one compiled body, same parameters).
@@ -361,7 +364,8 @@ def depthwise_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array, policy: Pol
         return out + bias
     if policy.depthwise != "shifts":
         raise ValueError(f"unknown depthwise kernel {policy.depthwise!r}")
-    return _depthwise_shifts(x, kernel[:, :, 0, :]) + bias
+    taps = x.shape[1] * x.shape[2] >= policy.depthwise_taps_min_positions
+    return _depthwise_shifts(x, kernel[:, :, 0, :], taps) + bias
 
 
 def _shift_sum(x: jax.Array, kernel: jax.Array) -> jax.Array:
@@ -372,9 +376,10 @@ def _shift_sum(x: jax.Array, kernel: jax.Array) -> jax.Array:
     h, w = x.shape[1:3]
     xp = jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0)))
 
-    # A loop rather than k*k unrolled taps: XLA:CPU split the unrolled form into ~22 kernels
-    # per layer (slices and full-size broadcasts of single taps), each compiled on its own;
-    # one row body compiles once. Same sums in the same order (rows outer, columns inner).
+    # A loop rather than k*k unrolled taps: the row body compiles once, where the unrolled
+    # taps are one large fusion per layer (`_tap_sum`; all six ViT-S decoder layers that way:
+    # `infer` compiles in 8.2 s instead of 6.8 s). Same sums in the same order (rows outer,
+    # columns inner).
     def row(i: jax.Array, out: jax.Array) -> jax.Array:
         rows = lax.dynamic_slice_in_dim(xp, i, h, axis=1)
         taps = lax.dynamic_index_in_dim(kernel, i, axis=0, keepdims=False)
@@ -385,22 +390,44 @@ def _shift_sum(x: jax.Array, kernel: jax.Array) -> jax.Array:
     return lax.fori_loop(0, k, row, jnp.zeros(x.shape, jnp.result_type(x, kernel)))
 
 
-@jax.custom_vjp
-def _depthwise_shifts(x: jax.Array, kernel: jax.Array) -> jax.Array:
+def _tap_sum(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """`_shift_sum` with its k*k taps unrolled into one fusion (same order of sums)."""
+    k = kernel.shape[0]
+    p = k // 2
+    h, w = x.shape[1:3]
+    xp = jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0)))
+    out = jnp.zeros(x.shape, jnp.result_type(x, kernel))
+    for i in range(k):
+        for j in range(k):
+            out = out + xp[:, i : i + h, j : j + w, :] * kernel[i, j]
+    # A no-op for float32 that XLA:CPU's YNNPACK fusions do not take: without it they pull
+    # the taps into the following LayerNorm -> Linear fusion as ~30 separate full-size
+    # buffers (the ConvNeXt block at 132x176x128: 31 fusions and 196 ms, against 6 fusions
+    # and 138 ms with it, and 159 ms for the row loop). On small maps the row loop is as fast
+    # and compiles faster, hence `Policy.depthwise_taps_min_positions`.
+    return lax.reduce_precision(out, exponent_bits=8, mantissa_bits=23)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _depthwise_shifts(x: jax.Array, kernel: jax.Array, taps: bool) -> jax.Array:
     """Depthwise correlation of NHWC `x` with a (k, k, C) kernel, zero padding k//2.
 
-    Float32 in both precisions (it is memory-bound). The custom VJP keeps only (x, kernel)
-    for the backward pass; autodiff of the k*k shifts would keep k*k shifted copies of the
-    padded map (ViT-S train step at 462x616: ~3 GiB of a 8.5 GiB peak).
+    `taps`: all k*k taps in one fusion (`_tap_sum`, faster on large maps) instead of a loop
+    over the kernel rows (`_shift_sum`). Float32 in both precisions (it is memory-bound).
+    The custom VJP keeps only (x, kernel) for the backward pass; autodiff of the k*k shifts
+    would keep k*k shifted copies of the padded map (ViT-S train step at 462x616: ~3 GiB of
+    a 8.5 GiB peak).
     """
-    return _shift_sum(x.astype(jnp.float32), kernel.astype(jnp.float32))
+    fn = _tap_sum if taps else _shift_sum
+    return fn(x.astype(jnp.float32), kernel.astype(jnp.float32))
 
 
-def _depthwise_fwd(x, kernel):
-    return _depthwise_shifts(x, kernel), (x, kernel)
+def _depthwise_fwd(x, kernel, taps):
+    return _depthwise_shifts(x, kernel, taps), (x, kernel)
 
 
-def _depthwise_bwd(res, g):
+def _depthwise_bwd(taps, res, g):
+    del taps  # the backward's own kernels do not depend on the forward's form
     x, kernel = res
     k = kernel.shape[0]
     p = k // 2
