@@ -19,7 +19,7 @@ from hypothesis import HealthCheck, settings  # noqa: E402
 # Bad-input property tests (tests/test_fuzz_*.py, helpers in tests/_fuzz.py). "ci", the
 # default, is fast and reproducible: few examples per property, derandomized (the same
 # inputs every run) and no example database. `--hypothesis-profile=long` tries 25x as many,
-# drawn at random: the longer run of tests/README.md.
+# drawn at random: the longer run in the README ("Bad input").
 settings.register_profile(
     "ci",
     max_examples=10,
