@@ -6,6 +6,7 @@
     python benchmarks/camera_probe.py --ridge 1024                     # is the cue linear?
     python benchmarks/camera_probe.py --head-fit 1024 --batch 0 --variants official,linear
     python benchmarks/camera_probe.py --cnn flatten --batch 32 --set data.augment.crop_mode=none
+    python benchmarks/camera_probe.py --goal                           # what the goal needs
 
 `--ckpt`: on the config's held-out scenes, the correlation of predicted and GT log focal
 length, their spreads (a head that predicts one camera for every image has spread ~0) and
@@ -40,6 +41,10 @@ Train and val corr show whether a head fits, memorises or generalises the frozen
 `--cnn mean|flatten`: a plain strided CNN trained on the images alone (the training stream,
 log-f loss), no UniDepth part: how much of the field of view the pixels give away at all.
 `--cnn vit`: the config's ViT encoder from scratch with the flatten read-out instead.
+`--goal`: no network. On the held-out GT cameras, the ARel_C of predictors whose log focal
+length has correlation rho with the GT's (Gaussian noise, the best centre and shrinkage for
+each rho, principal point at the best constant), against the best constant camera: how well
+a head must read the field of view before ARel_C reaches a given fraction of ARel_C0.
 `--set key=value` (repeatable) overrides the config, e.g. `data.augment.crop_mode=none`, or
 `--set 'data.datasets.*.oblique_deg=(30,60)'` (every training dataset).
 """
@@ -512,6 +517,39 @@ def _override(config: object, items: list[str]) -> None:
         assign(config, key.split("."), value)
 
 
+def goal(config: object, limit: int, draws: int = 200) -> None:
+    """Print the ARel_C / ARel_C0 that a log-f predictor of correlation rho reaches."""
+    K, hw = [], []
+    for src in pipeline.make_eval_sources(config.data).values():
+        for b in pipeline.eval_batches(src, batch_size=16, limit=min(limit, len(src))):
+            K.append(np.asarray(b["K"], np.float64))
+            hw += [b["depth"].shape[1:3]] * len(b["K"])
+    K = np.concatenate(K)
+    const = M.best_constant_camera(K, hw)
+    arel0 = float(np.mean(M.camera_metrics(K, const)["ARel_C"]))
+    size = np.asarray([max(s) for s in hw], np.float64)
+    lf = np.log(K[:, 0, 0] / size)
+    mu, sd = lf.mean(), lf.std()
+    c0 = float(np.log(const[0, 0, 0] / size[0]))
+    z = (lf - mu) / sd
+    rng = np.random.default_rng(0)
+    noise = rng.standard_normal((draws, len(K)))
+    print(f"{len(K)} held-out views, GT log-f std {sd:.3f}, ARel_C0 {arel0:.4f}")
+    print(f"{'rho':>5s} {'ARel_C':>7s} {'/ ARel_C0':>9s}")
+    for rho in (0.0, 0.3, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0):
+        best = np.inf
+        # Centre between the constant's log f (ARel's optimum at rho 0) and the GT mean.
+        grid = [(c, k) for c in np.linspace(c0, mu, 5) for k in np.linspace(0.0, 1.0, 21)]
+        for centre, shrink in grid:
+            # All noise draws at once: (draws * N) predicted cameras against the tiled GT.
+            pred = np.tile(const, (draws, 1, 1))
+            f = np.exp(centre + shrink * sd * (rho * z + np.sqrt(1 - rho**2) * noise)) * size
+            pred[:, 0, 0] = pred[:, 1, 1] = f.reshape(-1)
+            arel = M.camera_metrics(np.tile(K, (draws, 1, 1)), pred)["ARel_C"]
+            best = min(best, float(np.mean(arel)))
+        print(f"{rho:5.2f} {best:7.4f} {best / arel0:9.2f}")
+
+
 def main() -> None:
     """Parse flags and run the chosen probe."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -534,6 +572,7 @@ def main() -> None:
     ap.add_argument("--head-fit", type=int, default=0, help="train views for --head-fit")
     ap.add_argument("--cnn", default="", help="a read-out of the images alone: mean|flatten|vit")
     ap.add_argument("--variants", default="official,linear", help="--head-fit heads")
+    ap.add_argument("--goal", action="store_true", help="ARel_C reachable at each corr(log f)")
     ap.add_argument("--set", action="append", default=[], help="config override key=value")
     args = ap.parse_args()
     config = load_experiment(args.config)
@@ -564,8 +603,21 @@ def main() -> None:
     if args.cnn:
         lr = float(args.lr.split(",")[0])
         cnn(config, lr, args.steps, args.batch, args.eval_every, args.cnn)
-    if not (args.ckpt or args.overfit or args.stream or args.ridge or args.head_fit or args.cnn):
-        ap.error("give --ckpt WORKDIR, --overfit, --stream, --ridge N, --head-fit N or --cnn KIND")
+    if args.goal:
+        goal(config, args.limit)
+    if not (
+        args.ckpt
+        or args.overfit
+        or args.stream
+        or args.ridge
+        or args.head_fit
+        or args.cnn
+        or args.goal
+    ):
+        ap.error(
+            "give --ckpt WORKDIR, --overfit, --stream, --ridge N, --head-fit N, --cnn KIND "
+            "or --goal"
+        )
 
 
 if __name__ == "__main__":
