@@ -146,3 +146,48 @@ def test_oblique_cameras_turn_off_the_walls_and_the_street():
         validate_data_config(c)
     c.datasets = [dataset_entry("synthetic", oblique_deg=(30.0, 60.0))]
     validate_data_config(c)
+
+
+def test_spheres_rest_on_the_floor_and_leave_the_rest_of_the_scene_unchanged():
+    """`spheres=n` adds balls in view; every ball pixel lies on a ball; nothing else moves."""
+    from unidepth_jax.data import synthetic
+
+    plain = SyntheticScenes("mixed", num_samples=4, image_size=SIZE)
+    balls = SyntheticScenes("mixed", num_samples=4, image_size=SIZE, spheres=6)
+    covered = []
+    for i in range(4):
+        a, b = plain[i], balls[i]
+        np.testing.assert_array_equal(a["K"], b["K"])
+        same = a["depth"] == b["depth"]
+        np.testing.assert_array_equal(a["rgb"][same], b["rgb"][same])  # untouched pixels
+        both = (a["depth"] > 0) & (b["depth"] > 0)
+        assert (b["depth"][both] <= a["depth"][both] + 1e-4).all()  # balls only occlude
+        covered.append(1.0 - same.mean())
+    assert min(covered) > 0.0 and max(covered) < 0.6, covered
+
+    hw = (96, 128)
+    for build in (synthetic._build_room, synthetic._build_street):
+        rng = np.random.default_rng([11, 0])
+        K = synthetic._random_intrinsics(rng, *hw, (40.0, 110.0))
+        sc, R, origin = build(rng)
+        synthetic._add_spheres(sc, np.random.default_rng(3), K, R, origin, hw, 6)
+        assert len(sc.spheres) >= 3
+        _, depth = synthetic._render(sc, K, R, origin, hw, 80.0, 0)
+        world = synthetic._rotate(pixels.backproject(depth, K).reshape(-1, 3), R) + origin
+        gap = np.stack([np.linalg.norm(world - c, axis=1) - r for c, r, _ in sc.spheres])
+        on_ball = np.abs(gap).min(0) < 1e-6 * np.maximum(depth.reshape(-1), 1.0)
+        for c, r, _ in sc.spheres:
+            assert abs(c[1] - r) < 1e-9  # resting on the floor / road
+        # Placed where nothing blocks the view; a far ball may still fall between pixel
+        # centres or behind a nearer ball.
+        seen = (np.abs(gap) < 1e-6 * 80).any(1)
+        assert seen.mean() >= 0.5, seen
+        assert on_ball.sum() > 0.02 * depth.size
+    with pytest.raises(ValueError, match="spheres"):
+        SyntheticScenes("indoor", spheres=-1)
+    from unidepth_jax.data.config import dataset_entry, default_data_config, validate_data_config
+
+    c = default_data_config()
+    c.datasets = [dataset_entry("synthetic", spheres=2.5)]
+    with pytest.raises(ValueError, match=r"datasets\[0\]\.spheres"):
+        validate_data_config(c)

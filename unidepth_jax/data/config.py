@@ -30,6 +30,9 @@ _ENTRY_DEFAULTS: dict[str, dict[str, Any]] = {
         # (lo, hi) degrees: cameras turned that far off the walls / the street, so that two
         # vanishing points are in view (a stronger field-of-view cue); None: the default views.
         oblique_deg=None,
+        # Balls per scene resting on the floor / road (0: none, the default scenes): their
+        # images elongate with the angle off the axis, a direct field-of-view cue.
+        spheres=0,
     ),
     "folder": dict(
         path="",
@@ -228,10 +231,11 @@ def validate_data_config(config: Any, where: str = "config.data") -> None:
             if e["kind"] == "synthetic":
                 check_number(e, "num_samples", w, 1, integer=True)
                 _shape_list([e["image_size"]], f"{w}.image_size")
-                from unidepth_jax.data.synthetic import _check_oblique
+                from unidepth_jax.data.synthetic import _check_oblique, _check_spheres
 
                 try:
                     _check_oblique(e.get("oblique_deg"))
+                    _check_spheres(e.get("spheres", 0))
                 except ValueError as err:
                     raise ValueError(f"{w}.{err}") from None
     s = config["shape"]

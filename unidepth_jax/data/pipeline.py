@@ -102,6 +102,7 @@ def build_source(entry: Mapping[str, Any], seed: int = 0) -> Any:
             max_depth=entry["max_depth"],
             name=entry["name"],
             oblique_deg=entry.get("oblique_deg"),
+            spheres=entry.get("spheres", 0),
         )
     if kind == "folder":
         folder = readers.FolderDataset(

@@ -19,6 +19,11 @@ texture scale agree with the metric depth. The pinhole camera has a horizontal F
 random height, pitch, yaw and a little roll. Depth is z-buffer depth in metres; 0 marks sky
 and surfaces beyond `max_range` (80 m outdoors, like a lidar's reach).
 
+`spheres=n` adds up to n balls resting on the floor or the road, placed under random pixels
+of the lower half of the view where nothing blocks them (0, the default, renders the scenes
+as before): a ball's image elongates by 1 / cos of its angle off the optical axis, a direct
+field-of-view cue (docs/camera_learning.md section 11).
+
 `SyntheticSequence` films one scene from a camera moving along a path (walking through the
 room, driving along the street) with one fixed K: sequences for the shared-camera benchmark.
 """
@@ -35,6 +40,7 @@ from unidepth_jax import pixels
 
 _STREAM = 0x517E
 _SEQ_STREAM = 0x5E9C
+_SPHERE_STREAM = 0x5B4E
 _SPLITS = {"train": 0, "val": 1, "test": 2}
 SCENES = ("indoor", "outdoor")
 
@@ -59,6 +65,7 @@ class _Scene:
         self.fog = math.inf
         self.tyre = -1
         self.path: dict[str, Any] = {}  # start pose and travel direction (camera paths)
+        self.spheres: list[tuple[np.ndarray, float, int]] = []  # (centre, radius, material)
 
     def material(self, pattern: int, c1, c2=None, period: float = 1.0, **extra: Any) -> int:
         """Register a material and return its id."""
@@ -148,6 +155,7 @@ class SyntheticScenes:
         max_depth: float | None = None,
         name: str | None = None,
         oblique_deg: tuple[float, float] | None = None,
+        spheres: int = 0,
     ) -> None:
         if scene not in SCENES + ("mixed",):
             raise ValueError(f"synthetic scene must be one of {SCENES + ('mixed',)}, not {scene!r}")
@@ -160,6 +168,7 @@ class SyntheticScenes:
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.hfov_deg = tuple(float(x) for x in hfov_deg)
         self.oblique_deg = _check_oblique(oblique_deg)
+        self.spheres = _check_spheres(spheres)
         default_range = 20.0 if scene == "indoor" else 80.0
         self.max_range = float(max_range if max_range is not None else default_range)
         self.min_depth = float(min_depth)
@@ -187,6 +196,10 @@ class SyntheticScenes:
             scene, R, origin = _build_room(rng, oblique_deg=self.oblique_deg)
         else:
             scene, R, origin = _build_street(rng, oblique_deg=self.oblique_deg)
+        if self.spheres:
+            # Its own stream: the rest of the scene is drawn exactly as without balls.
+            srng = np.random.default_rng([_SPHERE_STREAM, self.seed, _SPLITS[self.split], index])
+            _add_spheres(scene, srng, K, R, origin, (h, w), self.spheres)
         noise_seed = int(rng.integers(1 << 30))
         rgb, depth = _render(scene, K, R, origin, (h, w), self.max_range, noise_seed)
         rgb = rgb + rng.normal(0.0, 1.5 / 255.0, rgb.shape)
@@ -326,6 +339,83 @@ def _check_oblique(oblique_deg) -> tuple[float, float] | None:
     if not 0.0 <= lo <= hi < 90.0:
         raise ValueError(f"oblique_deg must be (lo, hi) with 0 <= lo <= hi < 90, got {oblique_deg}")
     return lo, hi
+
+
+def _check_spheres(spheres) -> int:
+    """Validate `spheres`: a whole number of balls per scene, 0 <= n <= 32."""
+    if isinstance(spheres, bool) or not isinstance(spheres, (int, np.integer)):
+        raise ValueError(f"spheres must be a whole number of balls per scene, got {spheres!r}")
+    if not 0 <= spheres <= 32:
+        raise ValueError(f"spheres must be between 0 and 32, got {spheres}")
+    return int(spheres)
+
+
+def _add_spheres(sc: _Scene, rng, K, R, origin, shape: tuple[int, int], n: int) -> None:
+    """Up to `n` balls resting on the floor or road, placed under pixels drawn across the view.
+
+    A ball's image is an ellipse whose elongation is 1 / cos of its angle off the optical
+    axis, so balls towards the image edges show the field of view directly.
+    """
+    h, w = shape
+    indoor = sc.room is not None
+    for _ in range(10 * n):
+        if len(sc.spheres) >= n:
+            break
+        r = rng.uniform(0.12, 0.4) if indoor else rng.uniform(0.3, 0.8)
+        u, v = rng.uniform(0.0, w), rng.uniform(0.45 * h, h)
+        ray = _rotate(np.array([[(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], 1.0]]), R)[0]
+        if ray[1] > -1e-3 or origin[1] <= r + 0.05:
+            continue
+        c = origin + ray * (r - origin[1]) / ray[1]  # the ray meets the ball centres' plane
+        depth = (c - origin) @ _rotate(np.array([[0.0, 0.0, 1.0]]), R)[0]
+        if not (1.5 if indoor else 4.0) + r <= depth <= (10.0 if indoor else 40.0):
+            continue
+        if indoor and not (r <= c[0] <= sc.room[0] - r and r <= c[2] <= sc.room[2] - r):
+            continue
+        if any(np.linalg.norm(c - c2) < r + r2 for c2, r2, _ in sc.spheres):
+            continue
+        if _ray_blocked(sc, origin, ray, (c - origin)[1] / ray[1] - r / np.linalg.norm(ray)):
+            continue  # inside or behind furniture, a car or a kerb: it would not be seen
+        hue = rng.uniform()
+        mat = sc.material(
+            _PLAIN, _hsv(hue, rng.uniform(0.5, 0.9), rng.uniform(0.6, 0.95)), period=0.1
+        )
+        sc.spheres.append((c, float(r), mat))
+
+
+def _ray_blocked(sc: _Scene, origin: np.ndarray, ray: np.ndarray, t_max: float) -> bool:
+    """Whether one ray meets any box before the ray parameter `t_max`."""
+    if not sc.bmin:
+        return False
+    inv = 1.0 / np.where(np.abs(ray) < 1e-12, 1e-12, ray)
+    ta = (np.asarray(sc.bmin) - origin) * inv
+    tb = (np.asarray(sc.bmax) - origin) * inv
+    near = np.minimum(ta, tb).max(1)
+    far = np.maximum(ta, tb).min(1)
+    return bool(((near <= far) & (far > 0) & (near < t_max)).any())
+
+
+def _hit_spheres(sc: _Scene, origin, d, t_best, mat, normal) -> np.ndarray:
+    """Ray-sphere tests; nearer hits overwrite `t_best`, `mat` and `normal` in place.
+
+    Returns the mask of rays that hit a ball.
+    """
+    hit_any = np.zeros(d.shape[0], bool)
+    a = np.einsum("ij,ij->i", d, d)
+    for c, r, m in sc.spheres:
+        oc = origin - c
+        b = d @ oc
+        disc = b * b - a * (oc @ oc - r * r)
+        ok = disc > 0
+        t = np.where(ok, (-b - np.sqrt(np.where(ok, disc, 0.0))) / a, np.inf)
+        hit = ok & (t > 1e-6) & (t < t_best)
+        if not hit.any():
+            continue
+        t_best[hit] = t[hit]
+        mat[hit] = m
+        normal[hit] = (origin + t[hit, None] * d[hit] - c) / r
+        hit_any |= hit
+    return hit_any
 
 
 def _oblique_yaw(u: float, axis: float, oblique_deg: tuple[float, float]) -> float:
@@ -865,12 +955,16 @@ def _render(
     inv = 1.0 / np.where(np.abs(d) < 1e-12, 1e-12, d)
     t_best, mat, axis = _hit_room_and_ground(sc, origin, d, inv)
     box_id = _hit_boxes(sc, K, R, origin, shape, inv, t_best, mat, axis)
+    normal = np.zeros((d.shape[0], 3))
+    normal[np.arange(d.shape[0]), axis] = -np.sign(d[np.arange(d.shape[0]), axis])
+    if sc.spheres:
+        ball = _hit_spheres(sc, origin, d, t_best, mat, normal)
+        box_id[ball] = -1
+        axis[ball] = np.argmax(np.abs(normal[ball]), axis=1)  # texture coordinates' axis
     finite = np.isfinite(t_best) & (mat >= 0)
     t = np.where(finite, t_best, 0.0)
     p = origin + t[:, None] * d
     dist = t * np.linalg.norm(d, axis=1)
-    normal = np.zeros((d.shape[0], 3))
-    normal[np.arange(d.shape[0]), axis] = -np.sign(d[np.arange(d.shape[0]), axis])
     rgb = _albedo(sc, K, d, p, dist, normal, mat, axis, box_id, finite, noise_seed)
     rgb = rgb * _lighting(sc, normal, p)[:, None]
     if sc.sky is not None:
