@@ -366,15 +366,16 @@ def _add_spheres(sc: _Scene, rng, K, R, origin, shape: tuple[int, int], n: int) 
         ray = _rotate(np.array([[(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], 1.0]]), R)[0]
         if ray[1] > -1e-3 or origin[1] <= r + 0.05:
             continue
-        c = origin + ray * (r - origin[1]) / ray[1]  # the ray meets the ball centres' plane
-        depth = (c - origin) @ _rotate(np.array([[0.0, 0.0, 1.0]]), R)[0]
+        t = (r - origin[1]) / ray[1]
+        c = origin + ray * t  # the ray meets the ball centres' plane
+        depth = (c - origin) @ R[:, 2]  # R[:, 2]: the optical axis in the world
         if not (1.5 if indoor else 4.0) + r <= depth <= (10.0 if indoor else 40.0):
             continue
         if indoor and not (r <= c[0] <= sc.room[0] - r and r <= c[2] <= sc.room[2] - r):
             continue
         if any(np.linalg.norm(c - c2) < r + r2 for c2, r2, _ in sc.spheres):
             continue
-        if _ray_blocked(sc, origin, ray, (c - origin)[1] / ray[1] - r / np.linalg.norm(ray)):
+        if _ray_blocked(sc, origin, ray, t - r / np.linalg.norm(ray)):
             continue  # inside or behind furniture, a car or a kerb: it would not be seen
         hue = rng.uniform()
         mat = sc.material(
