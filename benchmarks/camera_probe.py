@@ -174,7 +174,7 @@ def _stream_one(
     cfg = ModelConfig.from_dict(config.model)
     net = UniDepthNet(cfg)
     infer = build_infer_fn(cfg)  # built once: every held-out pass reuses its compile
-    head = ("camera_layer", "token_adapter", "input_adapter", "level_embed")
+    head = ("camera_layer", "camera_grid", "token_adapter", "input_adapter", "level_embed")
     it = pipeline.make_train_iterator(config.data)
     b = next(it)
     params = net.init(jax.random.PRNGKey(0), jnp.asarray(b["image"][:1]))["params"]

@@ -45,7 +45,8 @@ MODEL_FIELDS = [
     ("encoder", "num_heads"), ("encoder", "mlp_ratio"), ("encoder", "patch_size"),
     ("encoder", "img_size"), ("encoder", "output_idx"), ("encoder", "interpolate_offset"),
     ("decoder",), ("decoder", "hidden_dim"), ("decoder", "depths"), ("decoder", "num_heads"),
-    ("decoder", "expansion"), ("decoder", "camera_pos_scale"), ("decoder", "nonexistent"),
+    ("decoder", "expansion"), ("decoder", "camera_pos_scale"), ("decoder", "camera_head"),
+    ("decoder", "camera_grid"), ("decoder", "nonexistent"),
     ("nonexistent",),
 ]  # fmt: skip
 

@@ -195,3 +195,45 @@ def test_camera_pos_scale_zero_feeds_the_camera_head_features_alone(tiny_a):
     for bad in (-1.0, float("nan"), "0"):
         with pytest.raises(ValueError, match="decoder.camera_pos_scale must be a finite number"):
             ModelConfig.from_dict({"decoder": {"camera_pos_scale": bad}})
+
+
+def test_grid_camera_head_replaces_only_the_camera_head(tiny_a):
+    """decoder.camera_head="grid" (a from-scratch option) swaps the attention head for a
+    position-by-position read-out: it starts every image at f = max(H, W)/2 with the centre as
+    principal point, reads any input shape with the same parameters, learns per-image cameras
+    once trained, and leaves the depth head's computation given the rays untouched."""
+    cfg, params = tiny_a
+    x = jnp.asarray(nhwc(load_npz("tiny_a", "ed_b1_56x70.npz")["image"]))
+    x = jnp.concatenate([x, x[:, ::-1, ::-1]])  # two different images
+    grid = dataclasses.replace(cfg, decoder=dataclasses.replace(cfg.decoder, camera_head="grid"))
+    net = UniDepthNet(grid)
+    fresh = net.init(jax.random.PRNGKey(1), x)["params"]
+    assert "camera_layer" not in fresh["pixel_decoder"]
+    dec = dict(params["pixel_decoder"], camera_grid=fresh["pixel_decoder"]["camera_grid"])
+    dec.pop("camera_layer")
+    p = dict(params, pixel_decoder=dec)
+    assert jax.tree.structure(p) == jax.tree.structure(fresh)
+    fwd = jax.jit(lambda p, x, rays=None: net.apply({"params": p}, x, rays=rays))
+    out = fwd(p, x)
+    h, w = x.shape[1:3]
+    want = np.array([[max(h, w) / 2, 0, w / 2], [0, max(h, w) / 2, h / 2], [0, 0, 1]])
+    np.testing.assert_allclose(out["intrinsics"], np.broadcast_to(want, (2, 3, 3)), rtol=1e-6)
+    # A trained (here: random) last layer gives each image its own camera.
+    head = dict(dec["camera_grid"])
+    head["out"] = {
+        "kernel": 0.05 * jax.random.normal(jax.random.PRNGKey(2), head["out"]["kernel"].shape),
+        "bias": head["out"]["bias"],
+    }
+    p2 = dict(p, pixel_decoder=dict(dec, camera_grid=head))
+    raw = fwd(p2, x)["camera_raw"]
+    assert np.abs(raw[0] - raw[1]).max() > 1e-3
+    tall = jax.image.resize(x, (2, 84, 56, 3), "linear")  # another grid, same parameters
+    assert np.isfinite(fwd(p2, tall)["camera_raw"]).all()
+    # Given the rays, depth is the official model's: only the camera head changed.
+    rays = jnp.asarray(_forward(cfg, params, x)["rays"])
+    official = jax.jit(lambda x: UniDepthNet(cfg).apply({"params": params}, x, rays=rays))(x)
+    np.testing.assert_allclose(fwd(p2, x, rays)["depth"], official["depth"], rtol=1e-5)
+    for bad, match in (("mlp", "decoder.camera_head must be"), ((4,), "decoder.camera_grid")):
+        key = "camera_head" if isinstance(bad, str) else "camera_grid"
+        with pytest.raises(ValueError, match=match):
+            ModelConfig.from_dict({"decoder": {key: bad}})

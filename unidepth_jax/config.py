@@ -86,6 +86,12 @@ class DecoderConfig:
     # then learns one camera for every image (docs/camera_learning.md);
     # 0 feeds the head the features alone. The depth head's embeddings are unaffected.
     camera_pos_scale: float = 1.0
+    # "attention" is the official camera head (class-token prompts pool the level tokens).
+    # "grid" (a from-scratch option, no official weights) reads the level tokens resized to
+    # `camera_grid` position by position with an MLP, so where a cue sits in the image is
+    # kept; docs/camera_learning.md section 13 measures why.
+    camera_head: str = "attention"
+    camera_grid: tuple[int, int] = (4, 4)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -313,6 +319,13 @@ class ModelConfig:
         remats = ("none", "attention", "blocks_save_dots", "blocks")
         if self.remat not in remats:
             raise ValueError(f"remat must be one of {remats}, got {self.remat!r}")
+        if d.camera_head not in ("attention", "grid"):
+            raise ValueError(
+                f"decoder.camera_head must be 'attention' (official) or 'grid', got "
+                f"{d.camera_head!r}"
+            )
+        if len(d.camera_grid) != 2:
+            raise ValueError(f"decoder.camera_grid must be (h, w), got {d.camera_grid!r}")
         h, w = self.image_shape
         if e.kind == "vit" and (h % e.patch_size or w % e.patch_size):
             raise ValueError(
@@ -330,7 +343,7 @@ _INT_FIELDS = {
         embed_dim=1, depth=1, num_heads=1, patch_size=1, img_size=1, stage_depths=1, dims=1,
         output_idx=1,
     ),
-    "decoder": dict(hidden_dim=8, depths=0, num_heads=1, expansion=1),
+    "decoder": dict(hidden_dim=8, depths=0, num_heads=1, expansion=1, camera_grid=1),
     "": dict(image_shape=1),
 }  # fmt: skip
 

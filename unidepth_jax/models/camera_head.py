@@ -9,6 +9,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from unidepth_jax import geometry
 from unidepth_jax.models.layers import AttentionBlock, LayerNorm, Policy, PreNormMlp, gelu
 
 
@@ -45,6 +46,41 @@ class CameraHead(nn.Module):
             )
         # float32 out: the raw values are exponentiated into focal lengths.
         return PreNormMlp(2, out_dim=1, policy=policy, f32_out=True, name="out")(t)[..., 0]
+
+
+class GridCameraHead(nn.Module):
+    """Level tokens read position by position -> raw outputs (B, 4); not an official head.
+
+    `features` is a list of (B, N, D) level tokens on the row-major token `grid`, `tokens`
+    (B, L, D) the adapted class tokens. Each level is resized to `out_grid` (so every input
+    shape gives the same read-out), narrowed to `width` channels and flattened; an MLP maps
+    the lot to the four raw camera values. The attention head pools tokens with weights that
+    start uniform, averaging away where in the image a cue sits; a field-of-view cue is
+    positional (docs/camera_learning.md section 13). The last layer starts at zero: every
+    image begins at f = max(H, W)/2 and the principal point at the centre.
+    """
+
+    out_grid: tuple[int, int] = (4, 4)
+    width: int = 16
+    hidden: int = 256
+    policy: Policy = Policy()
+
+    @nn.compact
+    def __call__(
+        self, features: list[jax.Array], tokens: jax.Array, grid: tuple[int, int]
+    ) -> jax.Array:
+        policy = self.policy
+        b = tokens.shape[0]
+        parts = []
+        for i, x in enumerate(features):
+            x = geometry.flat_resize(x, grid, self.out_grid, True, policy.banded)
+            x = LayerNorm(epsilon=1e-5, name=f"norm_{i}")(x)
+            parts.append(policy.dense(self.width, name=f"narrow_{i}")(x).reshape(b, -1))
+        t = LayerNorm(epsilon=1e-5, name="norm_tokens")(tokens)
+        parts.append(policy.dense(self.width, name="narrow_tokens")(t).reshape(b, -1))
+        h = gelu(policy.dense(self.hidden, name="hidden")(jnp.concatenate(parts, axis=-1)))
+        out = nn.Dense(4, kernel_init=nn.initializers.zeros, name="out")
+        return out(h.astype(jnp.float32))
 
 
 def intrinsics_from_raw(raw: jax.Array, hw: tuple[int, int]) -> jax.Array:

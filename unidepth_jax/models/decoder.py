@@ -11,7 +11,7 @@ import jax.numpy as jnp
 
 from unidepth_jax import geometry
 from unidepth_jax.config import ModelConfig
-from unidepth_jax.models.camera_head import CameraHead, intrinsics_from_raw
+from unidepth_jax.models.camera_head import CameraHead, GridCameraHead, intrinsics_from_raw
 from unidepth_jax.models.depth_head import DepthHead
 from unidepth_jax.models.layers import LayerNorm, ListAdapter, Policy, gelu
 
@@ -85,9 +85,14 @@ class Decoder(nn.Module):
         cam_pos = pos + lvl
         if cfg.camera_pos_scale != 1.0:  # a from-scratch option; 1.0 is the official graph
             cam_pos = cam_pos * cfg.camera_pos_scale
-        raw = CameraHead(d, cfg.num_heads, cfg.expansion, policy=policy, name="camera_layer")(
-            jnp.concatenate(features, axis=1), toks, cam_pos
-        )
+        if cfg.camera_head == "grid":
+            raw = GridCameraHead(cfg.camera_grid, policy=policy, name="camera_grid")(
+                features, toks, grid
+            )
+        else:
+            raw = CameraHead(d, cfg.num_heads, cfg.expansion, policy=policy, name="camera_layer")(
+                jnp.concatenate(features, axis=1), toks, cam_pos
+            )
         K = intrinsics_from_raw(raw, hw)
         rays_pred, angles_pred = geometry.generate_rays(K, hw)
         cond = rays_pred if rays is None else rays
