@@ -233,6 +233,9 @@ def test_grid_camera_head_replaces_only_the_camera_head(tiny_a):
     rays = jnp.asarray(_forward(cfg, params, x)["rays"])
     official = jax.jit(lambda x: UniDepthNet(cfg).apply({"params": params}, x, rays=rays))(x)
     np.testing.assert_allclose(fwd(p2, x, rays)["depth"], official["depth"], rtol=1e-5)
+    # A config read back from JSON has lists where the dataclass has tuples.
+    back = ModelConfig.from_dict({"decoder": {"camera_head": "grid", "camera_grid": [3, 5]}})
+    assert back.decoder.camera_grid == (3, 5)
     for bad, match in (("mlp", "decoder.camera_head must be"), ((4,), "decoder.camera_grid")):
         key = "camera_head" if isinstance(bad, str) else "camera_grid"
         with pytest.raises(ValueError, match=match):

@@ -140,8 +140,9 @@ class ModelConfig:
         for k in ("output_idx", "stage_depths", "dims"):
             if k in enc:
                 enc[k] = _int_tuple(enc[k], f"encoder.{k}")
-        if "depths" in dec:
-            dec["depths"] = _int_tuple(dec["depths"], "decoder.depths")
+        for k in ("depths", "camera_grid"):
+            if k in dec:
+                dec[k] = _int_tuple(dec[k], f"decoder.{k}")
         rest = {k: v for k, v in fields.items() if k not in ("encoder", "decoder")}
         if "image_shape" in rest:
             rest["image_shape"] = _int_tuple(rest["image_shape"], "image_shape")
