@@ -26,21 +26,28 @@ def get_config() -> ml_collections.ConfigDict:
             img_size=518,
             output_idx=(1, 2, 4, 5),
         ),
-        decoder=dict(hidden_dim=64, depths=(2, 1, 1), num_heads=8, expansion=4),
+        # The grid camera head, not the official attention head: trained from scratch, the
+        # attention head predicts one camera for every image (docs/camera_learning.md §13).
+        decoder=dict(hidden_dim=64, depths=(2, 1, 1), num_heads=8, expansion=4, camera_head="grid"),
         remat="none",  # a field here, so --config.model.remat=... overrides it
         camera_stop_gradient=True,  # False: the "no stop-gradient" ablation
     )
 
-    # Data: the built-in synthetic rooms and streets at one network shape (one compile).
+    # Data: the built-in synthetic rooms and streets at one network shape (one compile), with
+    # balls and oblique views, the field-of-view cues a small network can read (§11-13).
     size = (96, 128)
+    cues = dict(image_size=size, spheres=6, oblique_deg=(30.0, 60.0))
     config.data.datasets = [
-        dataset_entry("synthetic", scene="indoor", image_size=size, num_samples=20000),
-        dataset_entry("synthetic", scene="outdoor", image_size=size, num_samples=20000),
+        dataset_entry("synthetic", scene="indoor", num_samples=20000, **cues),
+        dataset_entry("synthetic", scene="outdoor", num_samples=20000, **cues),
     ]
     config.data.eval_datasets = [
-        dataset_entry("synthetic", scene="indoor", split="val", image_size=size, num_samples=64),
-        dataset_entry("synthetic", scene="outdoor", split="val", image_size=size, num_samples=64),
+        dataset_entry("synthetic", scene="indoor", split="val", num_samples=64, **cues),
+        dataset_entry("synthetic", scene="outdoor", split="val", num_samples=64, **cues),
     ]
+    # Crops of 0.8-1.25x instead of the recipe's 0.5-2x: the two views still differ
+    # geometrically (the invariance loss), and the camera head learns (§13).
+    config.data.augment.random_scale = 1.25
     config.data.seed = 0
     config.data.global_batch_size = 4  # samples; x2 views = 8 images per step
     config.data.shape.mode = "fixed"

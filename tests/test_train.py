@@ -38,8 +38,10 @@ ROOT = Path(__file__).parent.parent
 
 
 def tiny_config():
-    """configs/tiny.py, shortened for tests."""
+    """configs/tiny.py, shortened for tests, with the official camera head: the tests train
+    the official fixture weights (tests/fixtures/tiny_a), which have no grid head."""
     c = load_experiment(ROOT / "configs" / "tiny.py")
+    c.model.decoder.camera_head = "attention"
     c.total_steps = 12
     c.eval_every = 0
     c.log_every = 1
@@ -492,9 +494,11 @@ def test_nonfinite_streak_stops_between_log_steps(tmp_path, env, tiny_a):
     sd["pixel_decoder.level_embeds"] = np.full_like(sd["pixel_decoder.level_embeds"], np.nan)
     save_file(sd, init / "model.safetensors")
     wd = tmp_path / "run"
-    extra = [f"--config.init={init}", "--config.max_nonfinite_streak=3"]
-    # 16 steps: the step test_kill9_resume_is_bitwise compiles (the init and the streak limit
-    # live on the host), so this run finds it in the shared compile cache.
+    extra = [
+        f"--config.init={init}",
+        "--config.max_nonfinite_streak=3",
+        "--config.model.decoder.camera_head=attention",  # the fixture's official head
+    ]
     cmd = _train_cmd(wd, steps=16, extra=extra, log_every=100, checkpoint_every=1000)
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
     assert r.returncode != 0
