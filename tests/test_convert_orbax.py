@@ -105,6 +105,22 @@ def test_torch_export_is_bitwise(name, converted, tmp_path):
     assert_bitwise_state_dicts(keymap.params_to_state_dict(params, extras), original)
 
 
+def test_grid_camera_head_does_not_export_to_torch(tmp_path, capsys):
+    """A model with the non-official grid camera head is refused by --to-torch with a message
+    that names the head, and writes nothing."""
+    import dataclasses
+
+    from unidepth_jax.models.unidepth import init_params
+
+    cfg = load_config(fixture_path("tiny_a"))
+    cfg = dataclasses.replace(cfg, decoder=dataclasses.replace(cfg.decoder, camera_head="grid"))
+    ck = checkpoints.save(tmp_path / "grid", cfg, init_params(cfg, jax.random.PRNGKey(0)))
+    assert checkpoints.load(ck)[0].decoder.camera_head == "grid"  # the folder itself is fine
+    assert cli("--to-torch", tmp_path / "out.safetensors", ck) != 0
+    assert "camera_head='grid'" in capsys.readouterr().err
+    assert not (tmp_path / "out.safetensors").exists()
+
+
 def test_bfloat16_checkpoints(converted, tmp_path):
     """--dtype bfloat16 stores bf16 params; export keeps them or casts on request."""
     out = tmp_path / "bf16"

@@ -200,8 +200,9 @@ def test_camera_pos_scale_zero_feeds_the_camera_head_features_alone(tiny_a):
 def test_grid_camera_head_replaces_only_the_camera_head(tiny_a):
     """decoder.camera_head="grid" (a from-scratch option) swaps the attention head for a
     position-by-position read-out: it starts every image at f = max(H, W)/2 with the centre as
-    principal point, reads any input shape with the same parameters, learns per-image cameras
-    once trained, and leaves the depth head's computation given the rays untouched."""
+    principal point, reads any input shape with the same parameters, gives each image its own
+    camera once its last layer is not zero, and leaves the depth head's computation given the
+    rays untouched."""
     cfg, params = tiny_a
     x = jnp.asarray(nhwc(load_npz("tiny_a", "ed_b1_56x70.npz")["image"]))
     x = jnp.concatenate([x, x[:, ::-1, ::-1]])  # two different images

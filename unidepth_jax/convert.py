@@ -123,6 +123,13 @@ def export_torch(
         raise formats.CheckpointError(
             f"{ckpt} is not a converted (unidepth.json) or official checkpoint folder"
         )
+    if cfg.decoder.camera_head != "attention":
+        # The official code has no grid head: its state dict would not load there.
+        raise formats.CheckpointError(
+            f"{ckpt} uses decoder.camera_head={cfg.decoder.camera_head!r}, which the official "
+            "code does not have; only models with the official attention camera head export "
+            "to its state dict (use the converted folder with unidepth_jax instead)"
+        )
     dst = Path(dst)
     view = keymap.official_view(params, extras, dtype)
     bar = tqdm(total=len(view), desc="exporting", unit="tensor", disable=not progress, leave=False)

@@ -82,14 +82,14 @@ class Decoder(nn.Module):
         pe = geometry.sine_position_encoding(grid[0], grid[1], d // 2).reshape(n, d)
         pos = jnp.broadcast_to(jnp.tile(jnp.asarray(pe), (len(ranges), 1))[None], lvl.shape)
 
-        cam_pos = pos + lvl
-        if cfg.camera_pos_scale != 1.0:  # a from-scratch option; 1.0 is the official graph
-            cam_pos = cam_pos * cfg.camera_pos_scale
-        if cfg.camera_head == "grid":
+        if cfg.camera_head == "grid":  # where each token sits is its place in the read-out
             raw = GridCameraHead(cfg.camera_grid, policy=policy, name="camera_grid")(
                 features, toks, grid
             )
         else:
+            cam_pos = pos + lvl
+            if cfg.camera_pos_scale != 1.0:  # a from-scratch option; 1.0 is the official graph
+                cam_pos = cam_pos * cfg.camera_pos_scale
             raw = CameraHead(d, cfg.num_heads, cfg.expansion, policy=policy, name="camera_layer")(
                 jnp.concatenate(features, axis=1), toks, cam_pos
             )
