@@ -70,6 +70,14 @@ def summarize(out: Path, names: list[str], seeds: list[int], walls: dict) -> Non
     rows = {
         (n, s): read_jsonl(out / n / f"seed_{s}" / "metrics.jsonl") for n in names for s in seeds
     }
+    empty = [
+        f"{n}/seed_{s}" for (n, s), r in rows.items() if not any(x["split"] == "eval" for x in r)
+    ]
+    if empty:
+        raise SystemExit(
+            f"no held-out evals under {out} for {', '.join(empty)}: train them first (drop "
+            "--summary_only) or pass the --out of the runs to summarize"
+        )
     print(f"\n{len(seeds)} seeds ({', '.join(map(str, seeds))}); mean +- sample std")
     print(f"{'variant':18s} {'step':>6s} " + " ".join(f"{k:>16s}" for k in KEYS))
     for n in names:
