@@ -85,7 +85,15 @@ def test_config_errors_are_clear():
         ModelConfig.from_official({"model": {"pixel_encoder": {"name": "resnet50"}}})
 
 
-@pytest.mark.parametrize("name", ["tiny", "vit_s", "vit_b", "vit_l", "convnext_l"])
+# finetune.py needs its `:data=...` arguments (tests/test_finetune.py).
+EXPERIMENTS = sorted(p.stem for p in CONFIGS.glob("*.py") if p.stem != "finetune")
+
+
+def test_experiment_list_is_complete():
+    assert {"tiny", "small", "vit_s", "vit_b", "vit_l", "convnext_l"} <= set(EXPERIMENTS)
+
+
+@pytest.mark.parametrize("name", EXPERIMENTS)
 def test_every_config_is_a_complete_experiment(name):
     """Each configs/*.py carries every field train.py reads (the official recipe as base)."""
     import jax
@@ -122,6 +130,16 @@ def test_every_config_is_a_complete_experiment(name):
 
 def _experiment(name):
     return load_experiment(CONFIGS / f"{name}.py")
+
+
+def test_small_is_tiny_trained_longer():
+    """configs/small.py changes the schedule only: same network, scenes and held-out set."""
+    tiny, small = _experiment("tiny"), _experiment("small")
+    assert small.total_steps > 4 * tiny.total_steps
+    assert small.model.to_dict() == tiny.model.to_dict()
+    assert small.data.to_dict() == tiny.data.to_dict()
+    assert small.optimizer.to_dict() == tiny.optimizer.to_dict()
+    assert small.loss.to_dict() == tiny.loss.to_dict()
 
 
 @pytest.mark.parametrize("name", ["vit_s", "vit_b", "vit_l", "convnext_l"])
