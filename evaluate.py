@@ -1,12 +1,14 @@
 """Evaluate a checkpoint with the paper's metrics (docs/official_behaviour.md §7).
 
-    python evaluate.py --ckpt=/tmp/tiny                               # synthetic val scenes
+    python evaluate.py --ckpt=/tmp/tiny                               # the run's held-out scenes
     python evaluate.py --config=configs/tiny.py --ckpt=DIR --camera=gt --dataset=synthetic_indoor
     python evaluate.py --ckpt=DIR --dataset=folder:/data/my_set       # generic folder format
 
 --ckpt is a training workdir, a converted Orbax checkpoint or an official folder. Datasets are
 the config's `data.eval_datasets` (NYUv2 / KITTI entries included, see unidepth_jax/data), or
-`folder:PATH`. Writes OUT/metrics.json (per dataset and per image) and OUT/<dataset>_NNN.png.
+`folder:PATH`; without --config, a training workdir's own held-out datasets (its config.json),
+else the default synthetic scenes. Writes OUT/metrics.json (per dataset and per image) and
+OUT/<dataset>_NNN.png.
 """
 
 from pathlib import Path
@@ -54,7 +56,12 @@ def main(argv: list[str]) -> None:
     del argv
     absl_logging.set_verbosity(absl_logging.WARNING)
     compilation.enable_cache(_CACHE.value)
-    data_cfg = _CONFIG.value.data if _CONFIG.value is not None else default_data_config()
+    if _CONFIG.value is not None:
+        data_cfg = _CONFIG.value.data
+    elif (data_cfg := evaluation.run_data_config(_CKPT.value)) is not None:
+        print(f"held-out datasets: the training run's {Path(_CKPT.value) / 'config.json'}")
+    else:
+        data_cfg = default_data_config()
     entries = {e["name"]: e for e in data_cfg.eval_datasets}
     chosen = {}
     for spec in _DATASETS.value or list(entries):

@@ -78,3 +78,28 @@ def test_evaluate_cli_on_training_checkpoint(tmp_path, tiny_a):
     ev = trainer.evaluate(params, {"synthetic_indoor": sources["synthetic_indoor"]}, cfg, 3, 3)
     for k in ("d1", "arel", "silog", "ARel_C", "ARel_C_const"):
         assert ev[f"synthetic_indoor/{k}"] == pytest.approx(agg[k], rel=1e-5), k
+
+
+def test_evaluate_defaults_to_the_training_runs_held_out_scenes(tmp_path):
+    """Without --config, a workdir is scored on the held-out sets its trainer reported."""
+    from unidepth_jax import evaluation
+
+    c = tiny_config()
+    c.data.eval_datasets[0]["name"] = "my_heldout"
+    c.data.eval_datasets[0]["spheres"] = 3
+    workdir = tmp_path / "run"
+    workdir.mkdir()
+    ckpt.write_config(workdir, c)
+    data = evaluation.run_data_config(workdir)
+    entries = {e["name"]: e for e in data.eval_datasets}
+    assert "my_heldout" in entries and entries["my_heldout"]["spheres"] == 3
+    # The JSON round trip keeps what build_source needs (lists where the config had tuples).
+    source = pipeline.build_source(entries["my_heldout"], data.seed)
+    want = pipeline.build_source(c.data.eval_datasets[0], c.data.seed)
+    assert len(source) == len(want)
+    assert (source[0]["rgb"] == want[0]["rgb"]).all()
+    # Not a training workdir (an official/converted folder's config.json, or none): defaults.
+    (tmp_path / "official").mkdir()
+    (tmp_path / "official" / "config.json").write_text('{"model": {}}')
+    assert evaluation.run_data_config(tmp_path / "official") is None
+    assert evaluation.run_data_config(tmp_path / "missing") is None

@@ -115,6 +115,24 @@ def evaluate_source(
     return {k: float(v) for k, v in agg.items()}, rows
 
 
+def run_data_config(ckpt: str | Path) -> Any | None:
+    """The `data` config of the training run in workdir `ckpt` (its config.json), else None."""
+    # Without --config, evaluate.py should score a training run on the held-out scenes the
+    # trainer reported (e.g. configs/tiny.py's balls and oblique views), not the defaults.
+    path = Path(ckpt) / "config.json"
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text()).get("data")
+    except (json.JSONDecodeError, AttributeError):
+        return None  # an official or converted folder's config.json: no training data section
+    if not isinstance(data, dict) or not data.get("eval_datasets"):
+        return None
+    import ml_collections
+
+    return ml_collections.ConfigDict(data)
+
+
 def format_table(results: Mapping[str, Mapping[str, float]]) -> str:
     """A plain-text table: one row per dataset, the paper's columns."""
     width = max([len("dataset"), *map(len, results)])
