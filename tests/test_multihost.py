@@ -187,10 +187,14 @@ def test_two_hosts_train_restore_kill_and_preempt(tmp_path, env):
     # --- D: restart both; SIGTERM to one host -> all checkpoint the same step and exit 0 ---
     t = time.time()
     resumed_at = max(done_c)
+    # Only D's own lines count: C may have logged steps past its last checkpoint before its
+    # kill, and a SIGTERM sent before D trains kills that host outright and leaves its peer
+    # waiting (seen once on a loaded CI machine).
+    logged_before = len(_logged_steps(w1))
     procs = _launch(env, tmp_path, "D", w1)
     deadline = time.time() + 600
     while time.time() < deadline and all(p.poll() is None for p in procs):
-        if any(s > resumed_at for s in _logged_steps(w1)):
+        if any(s > resumed_at for s in _logged_steps(w1)[logged_before:]):
             break
         time.sleep(0.02)
     assert all(p.poll() is None for p in procs), _tail(tmp_path, "D")
