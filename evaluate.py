@@ -11,6 +11,7 @@ else the default synthetic scenes. Writes OUT/metrics.json (per dataset and per 
 OUT/<dataset>_NNN.png.
 """
 
+import sys
 from pathlib import Path
 
 from absl import app, flags
@@ -18,6 +19,7 @@ from absl import logging as absl_logging
 from ml_collections import config_flags
 
 from unidepth_jax import compilation, evaluation
+from unidepth_jax.config import ConfigError
 from unidepth_jax.data import pipeline
 from unidepth_jax.data.config import dataset_entry, default_data_config
 from unidepth_jax.inference import UniDepthV1
@@ -58,10 +60,15 @@ def main(argv: list[str]) -> None:
     compilation.enable_cache(_CACHE.value)
     if _CONFIG.value is not None:
         data_cfg = _CONFIG.value.data
-    elif (data_cfg := evaluation.run_data_config(_CKPT.value)) is not None:
-        print(f"held-out datasets: the training run's {Path(_CKPT.value) / 'config.json'}")
     else:
-        data_cfg = default_data_config()
+        try:
+            data_cfg = evaluation.run_data_config(_CKPT.value)
+        except ConfigError as e:
+            sys.exit(f"FATAL {e}")
+        if data_cfg is not None:
+            print(f"held-out datasets: the training run's {Path(_CKPT.value) / 'config.json'}")
+        else:
+            data_cfg = default_data_config()
     entries = {e["name"]: e for e in data_cfg.eval_datasets}
     chosen = {}
     for spec in _DATASETS.value or list(entries):

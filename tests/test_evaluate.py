@@ -11,6 +11,7 @@ import jax
 import pytest
 from test_train import tiny_config
 
+from unidepth_jax.config import ConfigError
 from unidepth_jax.data import pipeline
 from unidepth_jax.inference import UniDepthV1
 from unidepth_jax.train import checkpoint as ckpt
@@ -88,7 +89,7 @@ def test_evaluate_defaults_to_the_training_runs_held_out_scenes(tmp_path):
     c.data.eval_datasets[0]["name"] = "my_heldout"
     c.data.eval_datasets[0]["spheres"] = 3
     workdir = tmp_path / "run"
-    workdir.mkdir()
+    (workdir / ckpt.CKPT_DIR).mkdir(parents=True)
     ckpt.write_config(workdir, c)
     data = evaluation.run_data_config(workdir)
     entries = {e["name"]: e for e in data.eval_datasets}
@@ -103,3 +104,7 @@ def test_evaluate_defaults_to_the_training_runs_held_out_scenes(tmp_path):
     (tmp_path / "official" / "config.json").write_text('{"model": {}}')
     assert evaluation.run_data_config(tmp_path / "official") is None
     assert evaluation.run_data_config(tmp_path / "missing") is None
+    # A training run whose config.json is unreadable is an error, not the default scenes.
+    (workdir / "config.json").write_text('{"data": {"eval_datasets": [')
+    with pytest.raises(ConfigError, match="cannot read the training run's .*--config="):
+        evaluation.run_data_config(workdir)

@@ -19,11 +19,13 @@ from pathlib import Path
 from typing import Any
 
 import cv2
+import ml_collections
 import numpy as np
 from tqdm import tqdm
 
+from unidepth_jax import checkpoints, viz
 from unidepth_jax import metrics as M
-from unidepth_jax import viz
+from unidepth_jax.config import ConfigError
 from unidepth_jax.data import pipeline
 from unidepth_jax.inference import UniDepthV1
 
@@ -115,21 +117,23 @@ def evaluate_source(
     return {k: float(v) for k, v in agg.items()}, rows
 
 
-def run_data_config(ckpt: str | Path) -> Any | None:
+def run_data_config(ckpt: str | Path) -> ml_collections.ConfigDict | None:
     """The `data` config of the training run in workdir `ckpt` (its config.json), else None."""
     # Without --config, evaluate.py should score a training run on the held-out scenes the
     # trainer reported (e.g. configs/tiny.py's balls and oblique views), not the defaults.
+    if checkpoints.checkpoint_kind(ckpt) != "workdir":
+        return None  # an official or converted folder, or no checkpoint: the default scenes
     path = Path(ckpt) / "config.json"
-    if not path.is_file():
-        return None
     try:
-        data = json.loads(path.read_text()).get("data")
-    except (json.JSONDecodeError, AttributeError):
-        return None  # an official or converted folder's config.json: no training data section
+        run = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ConfigError(
+            f"cannot read the training run's {path} ({type(e).__name__}: {e}); "
+            "pass --config=configs/<experiment>.py to choose the held-out datasets"
+        ) from None
+    data = run.get("data") if isinstance(run, dict) else None
     if not isinstance(data, dict) or not data.get("eval_datasets"):
-        return None
-    import ml_collections
-
+        return None  # a run written without a data section: the default scenes
     return ml_collections.ConfigDict(data)
 
 
