@@ -10,7 +10,9 @@
 
 `--ckpt`: on the config's held-out scenes, the correlation of predicted and GT log focal
 length, their spreads (a head that predicts one camera for every image has spread ~0) and
-the mean ARel_C against the best constant camera (evaluate.py's ARel_C0).
+the mean ARel_C against the best constant camera (evaluate.py's ARel_C0); then, over all
+held-out views, the RMS log-f error in four GT-hFoV quartiles beside the best constant's
+(does the read-out fail where the perspective cues fade, at narrow fields of view?).
 
 `--overfit`: one fixed training batch (the config's pipeline, `--crop` mode), the camera loss
 alone, Adam on every parameter from a fresh init, for each learning rate: the loss and the
@@ -77,11 +79,27 @@ def probe_checkpoint(ckpt: str, config: object, limit: int) -> None:
     model = UniDepthV1.from_pretrained(ckpt)
     print(f"{'dataset':20s} {'corr(log f)':>11s} {'std pred':>9s} {'std GT':>7s} "
           f"{'ARel_C':>7s} {'ARel_C0':>8s}")  # fmt: skip
+    rows = []
     for name, src in pipeline.make_eval_sources(config.data).items():
-        corr, sp, sg, arel, const = _camera_stats(
-            [src], lambda rgb: model.infer(rgb)["intrinsics_pred"], limit
-        )
+        stats = _camera_stats([src], lambda rgb: model.infer(rgb)["intrinsics_pred"], limit)
+        corr, sp, sg, arel, const = stats[:5]
         print(f"{name:20s} {corr:11.3f} {sp:9.4f} {sg:7.3f} {arel:7.4f} {const:8.4f}")
+        rows.append(stats[5])
+    _print_by_fov(*(np.concatenate(x) for x in zip(*rows, strict=True)))
+
+
+def _print_by_fov(lg: np.ndarray, lp: np.ndarray, hfov: np.ndarray) -> None:
+    """RMS log-f error of the predictions and of the best constant, by GT horizontal FoV: a
+    perspective cue weakens as the view narrows, so where the read-out fails says which."""
+    centre = lg.mean()  # the constant in log f with the least squared error
+    print(f"\n{'GT hFoV (deg)':14s} {'views':>5s} {'RMS err log f':>13s} {'constant':>9s} "
+          f"{'mean bias':>9s}")  # fmt: skip
+    edges = np.quantile(hfov, np.linspace(0.0, 1.0, 5))
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        m = (hfov >= lo) & (hfov <= hi)
+        err, err0 = lp[m] - lg[m], centre - lg[m]
+        print(f"{lo:5.0f} - {hi:5.0f}  {m.sum():5d} {np.sqrt(np.mean(err**2)):13.3f} "
+              f"{np.sqrt(np.mean(err0**2)):9.3f} {err.mean():+9.3f}")  # fmt: skip
 
 
 def _camera_stats(sources: list, predict, limit: int) -> tuple[float, ...]:
@@ -98,7 +116,8 @@ def _camera_stats(sources: list, predict, limit: int) -> tuple[float, ...]:
     corr = float(np.corrcoef(lg, lp)[0, 1]) if lp.std() > 0 else float("nan")
     arel = float(np.mean(M.camera_metrics(K, P)["ARel_C"]))
     const = float(np.mean(M.camera_metrics(K, M.best_constant_camera(K, hw))["ARel_C"]))
-    return corr, float(lp.std()), float(lg.std()), arel, const
+    hfov = np.degrees(2 * np.arctan(np.array([w for _, w in hw]) / (2 * K[:, 0, 0])))
+    return corr, float(lp.std()), float(lg.std()), arel, const, (lg, lp, hfov)
 
 
 def _log_focal(K, hw: tuple[int, int]) -> jax.Array:
@@ -137,7 +156,7 @@ def _held_out(infer, config: object, params: dict, limit: int) -> str:
     """corr(log f), ARel_C and ARel_C0 over the held-out scenes, as one line."""
     sources = list(pipeline.make_eval_sources(config.data).values())
     predict = lambda rgb: infer(params, jnp.asarray(rgb), None)["intrinsics_pred"]  # noqa: E731
-    corr, sp, _, arel, const = _camera_stats(sources, predict, limit)
+    corr, sp, _, arel, const, _ = _camera_stats(sources, predict, limit)
     return (
         f"held-out corr(log f) {corr:6.3f}, pred std {sp:.3f}, "
         f"ARel_C {arel:.4f} (ARel_C0 {const:.4f})"
