@@ -241,3 +241,32 @@ def test_grid_camera_head_replaces_only_the_camera_head(tiny_a):
         key = "camera_head" if isinstance(bad, str) else "camera_grid"
         with pytest.raises(ValueError, match=match):
             ModelConfig.from_dict({"decoder": {key: bad}})
+
+
+@pytest.mark.parametrize(
+    "path",
+    [
+        ("pixel_encoder", "blocks_0", "attn", "qkv", "kernel"),  # a Dense
+        ("pixel_encoder", "patch_embed", "proj", "kernel"),  # a Conv
+        ("pixel_encoder", "blocks_0", "norm1", "scale"),  # a LayerNorm
+        ("pixel_encoder", "blocks_0", "ls1", "gamma"),  # our own modules' parameters
+        ("pixel_decoder", "camera_layer", "latents_pos"),
+    ],
+)
+def test_a_parameter_of_the_wrong_shape_is_named(tiny_a, path):
+    """apply() still checks every parameter's shape (without re-tracing its initializer)."""
+    import flax
+
+    cfg, params = tiny_a
+    leaf = params
+    for k in path[:-1]:
+        leaf = leaf[k]
+    assert path[-1] in leaf, f"{path} is not in the tiny_a tree: {sorted(leaf)}"
+    bad = jax.tree.map(lambda x: x, params)  # a copy of the nested dicts
+    node = bad
+    for k in path[:-1]:
+        node = node[k]
+    node[path[-1]] = jnp.zeros((*node[path[-1]].shape[:-1], node[path[-1]].shape[-1] + 1))
+    x = jnp.zeros((1, *cfg.image_shape, 3))
+    with pytest.raises(flax.errors.ScopeParamShapeError, match=path[-1]):
+        jax.eval_shape(lambda p: UniDepthNet(cfg).apply({"params": p}, x), bad)

@@ -10,10 +10,18 @@ import jax
 import jax.numpy as jnp
 
 from unidepth_jax import geometry
-from unidepth_jax.models.layers import AttentionBlock, LayerNorm, Policy, PreNormMlp, gelu
+from unidepth_jax.models.layers import (
+    AttentionBlock,
+    Dense,
+    LayerNorm,
+    ParamsWithoutRetrace,
+    Policy,
+    PreNormMlp,
+    gelu,
+)
 
 
-class CameraHead(nn.Module):
+class CameraHead(ParamsWithoutRetrace, nn.Module):
     """Four camera tokens -> raw outputs (B, 4) for (fx, fy, cx, cy).
 
     `tokens` (B, 4, D) are the adapted class tokens (already stop-gradient'ed by the caller),
@@ -79,7 +87,7 @@ class GridCameraHead(nn.Module):
         t = LayerNorm(epsilon=1e-5, name="norm_tokens")(tokens)
         parts.append(policy.dense(self.width, name="narrow_tokens")(t).reshape(b, -1))
         h = gelu(policy.dense(self.hidden, name="hidden")(jnp.concatenate(parts, axis=-1)))
-        out = nn.Dense(4, kernel_init=nn.initializers.zeros, name="out")
+        out = Dense(4, kernel_init=nn.initializers.zeros, name="out")
         return out(h.astype(jnp.float32))
 
 

@@ -12,12 +12,18 @@ import flax.linen as nn
 import jax
 
 from unidepth_jax.config import EncoderConfig
-from unidepth_jax.models.layers import DepthwiseConv, LayerNorm, PlainMlp, Policy
+from unidepth_jax.models.layers import (
+    DepthwiseConv,
+    LayerNorm,
+    ParamsWithoutRetrace,
+    PlainMlp,
+    Policy,
+)
 
 _init = nn.initializers.truncated_normal(0.02)
 
 
-class ConvNeXtBlock(nn.Module):
+class ConvNeXtBlock(ParamsWithoutRetrace, nn.Module):
     """Depthwise 7x7 -> LayerNorm(1e-6) -> MLP(4C) -> gamma -> residual, on NHWC maps."""
 
     policy: Policy = Policy()

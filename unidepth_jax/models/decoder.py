@@ -13,7 +13,7 @@ from unidepth_jax import geometry
 from unidepth_jax.config import ModelConfig
 from unidepth_jax.models.camera_head import CameraHead, GridCameraHead, intrinsics_from_raw
 from unidepth_jax.models.depth_head import DepthHead
-from unidepth_jax.models.layers import LayerNorm, ListAdapter, Policy, gelu
+from unidepth_jax.models.layers import LayerNorm, ListAdapter, ParamsWithoutRetrace, Policy, gelu
 
 
 def level_ranges(output_idx: tuple[int, ...]) -> list[tuple[int, int]]:
@@ -28,7 +28,7 @@ def common_grid(shapes: list[tuple[int, int]]) -> tuple[int, int]:
     return distinct[-2] if len(distinct) > 1 else distinct[0]
 
 
-class Decoder(nn.Module):
+class Decoder(ParamsWithoutRetrace, nn.Module):
     """Encoder outputs -> predicted K, its rays, [D8, D4, D2] and the depth features F16.
 
     feats: per-block NHWC maps (class tokens already added for DINO encoders); cls: per-block

@@ -13,6 +13,7 @@ import math
 from collections.abc import Callable
 from typing import Any
 
+import flax
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -92,7 +93,7 @@ class Policy:
                 kwargs["dot_general"] = _bf16_dot_general
             else:
                 kwargs.update(dtype=jnp.bfloat16, dot_general=_bf16_dot_general_bf16_out)
-        return nn.Dense(features, **kwargs)
+        return Dense(features, **kwargs)
 
     def conv(
         self, features: int, kernel_size: tuple[int, ...], f32_out: bool = False, **kwargs: Any
@@ -104,7 +105,7 @@ class Policy:
                 kwargs["conv_general_dilated"] = _bf16_conv
             else:
                 kwargs.update(dtype=jnp.bfloat16, conv_general_dilated=_bf16_conv_bf16_out)
-        return nn.Conv(features, kernel_size, **kwargs)
+        return Conv(features, kernel_size, **kwargs)
 
     def einsum(self, spec: str, a: jax.Array, b: jax.Array) -> jax.Array:
         """Two-operand einsum with this policy's matmul precision (float32 result)."""
@@ -179,8 +180,44 @@ def _bf16_conv_bf16_out(lhs, rhs, *args, **kwargs):
     return _bf16_conv(lhs, rhs, *args, **kwargs).astype(jnp.bfloat16)
 
 
-# Exact two-pass variance: DINOv2 residual streams carry large-magnitude channels.
-LayerNorm = functools.partial(nn.LayerNorm, use_fast_variance=False)
+class ParamsWithoutRetrace:
+    """Mixin for Flax modules: an existing parameter is returned after a plain shape check.
+
+    Flax's `param` re-traces the initializer under `jax.eval_shape` on every `apply` to
+    check the shape, ~1.5 ms per parameter: about half of tracing the tiny model (README,
+    "Performance": tracing; `benchmarks/trace_time.py`). Here the shape argument (`init(key,
+    shape, ...)`, as every initializer of these modules takes it) is compared directly; any
+    other call falls back to Flax's own path. Init (the parameter is missing) is unchanged.
+    """
+
+    def param(self, name: str, init_fn: Callable[..., Any], *init_args: Any, **kwargs: Any) -> Any:
+        """`nn.Module.param`, without re-tracing `init_fn` when the parameter exists."""
+        shape = init_args[0] if init_args else None
+        is_shape = isinstance(shape, tuple | list) and all(isinstance(d, int) for d in shape)
+        if not is_shape or kwargs or self.scope is None or not self.has_variable("params", name):
+            return super().param(name, init_fn, *init_args, **kwargs)
+        shape = tuple(shape)  # nn.LayerNorm passes a list
+        value = self.variable("params", name).value  # exists: `variable` never calls init
+        if jnp.shape(value) != shape:
+            raise flax.errors.ScopeParamShapeError(
+                name, self.scope.path_text, jnp.shape(value), shape
+            )
+        return value
+
+
+class Dense(ParamsWithoutRetrace, nn.Dense):
+    """`nn.Dense` (same parameters, init and numerics), traced faster in `apply`."""
+
+
+class Conv(ParamsWithoutRetrace, nn.Conv):
+    """`nn.Conv` (same parameters, init and numerics), traced faster in `apply`."""
+
+
+class LayerNorm(ParamsWithoutRetrace, nn.LayerNorm):
+    """`nn.LayerNorm` with the exact two-pass variance (DINOv2 residual streams carry
+    large-magnitude channels), traced faster in `apply`."""
+
+    use_fast_variance: bool = False
 
 
 def gelu(x: jax.Array) -> jax.Array:
@@ -188,7 +225,7 @@ def gelu(x: jax.Array) -> jax.Array:
     return nn.gelu(x, approximate=False)
 
 
-class LayerScale(nn.Module):
+class LayerScale(ParamsWithoutRetrace, nn.Module):
     """Per-channel scale `x * gamma`."""
 
     init_value: float = 1.0
@@ -453,7 +490,7 @@ def _depthwise_bwd(taps, res, g):
 _depthwise_shifts.defvjp(_depthwise_fwd, _depthwise_bwd)
 
 
-class DepthwiseConv(nn.Module):
+class DepthwiseConv(ParamsWithoutRetrace, nn.Module):
     """k x k depthwise convolution (groups = C, zero padding k//2) on NHWC maps.
 
     Same parameters as `nn.Conv(C, (k, k), feature_group_count=C)` (kernel (k, k, 1, C), bias);
@@ -472,7 +509,7 @@ class DepthwiseConv(nn.Module):
         return depthwise_conv(x, kernel, bias, self.policy)
 
 
-class CvnxtBlock(nn.Module):
+class CvnxtBlock(ParamsWithoutRetrace, nn.Module):
     """ConvNeXt block on NHWC maps: depthwise 7x7 -> LN -> MLP -> gamma -> residual."""
 
     expansion: int = 4

@@ -17,7 +17,14 @@ import jax.numpy as jnp
 
 from unidepth_jax import geometry
 from unidepth_jax.config import EncoderConfig
-from unidepth_jax.models.layers import LayerNorm, LayerScale, PlainMlp, Policy, softmax_attention
+from unidepth_jax.models.layers import (
+    LayerNorm,
+    LayerScale,
+    ParamsWithoutRetrace,
+    PlainMlp,
+    Policy,
+    softmax_attention,
+)
 
 # DINOv2 pretraining init (timm ViT): trunc-normal 0.02 for linears.
 _init = nn.initializers.truncated_normal(0.02)
@@ -92,7 +99,7 @@ def interpolate_pos_embed(
     return jnp.concatenate([cls_pos, grid.reshape(1, h * w, -1).astype(pos_embed.dtype)], axis=1)
 
 
-class DinoViT(nn.Module):
+class DinoViT(ParamsWithoutRetrace, nn.Module):
     """DINOv2 ViT returning every block's patch tokens (B, h, w, C) and class token (B, C)."""
 
     cfg: EncoderConfig
