@@ -206,3 +206,25 @@ def test_depthwise_taps_only_on_large_maps():
 
     assert uses_taps(128, 128) and uses_taps(132, 176)
     assert not uses_taps(127, 128) and not uses_taps(66, 88)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_layernorm_is_flax_layernorm_bitwise(dtype):
+    """layers.LayerNorm == nn.LayerNorm(use_fast_variance=False): params, outputs, grads."""
+    import flax.linen as nn
+
+    from unidepth_jax.models.layers import LayerNorm
+
+    ref, ours = nn.LayerNorm(epsilon=1e-5, use_fast_variance=False), LayerNorm(epsilon=1e-5)
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(0), 3)
+    # Large-magnitude channels, as in DINOv2's residual stream.
+    x = (jax.random.normal(k1, (2, 5, 7, 48)) * 30.0 + 5.0).astype(dtype)
+    assert jax.tree.map(jnp.shape, ref.init(k1, x)) == jax.tree.map(jnp.shape, ours.init(k1, x))
+    p = {"params": {"scale": jax.random.normal(k2, (48,)), "bias": jax.random.normal(k3, (48,))}}
+    for f in (
+        lambda m: jax.jit(m.apply)(p, x),
+        lambda m: jax.jit(jax.grad(lambda p, x: (m.apply(p, x) ** 2).sum(), (0, 1)))(p, x),
+    ):
+        for a, b in zip(jax.tree.leaves(f(ref)), jax.tree.leaves(f(ours)), strict=True):
+            assert a.dtype == b.dtype
+            np.testing.assert_array_equal(np.asarray(a, np.float32), np.asarray(b, np.float32))

@@ -213,11 +213,28 @@ class Conv(ParamsWithoutRetrace, nn.Conv):
     """`nn.Conv` (same parameters, init and numerics), traced faster in `apply`."""
 
 
-class LayerNorm(ParamsWithoutRetrace, nn.LayerNorm):
-    """`nn.LayerNorm` with the exact two-pass variance (DINOv2 residual streams carry
-    large-magnitude channels), traced faster in `apply`."""
+class LayerNorm(ParamsWithoutRetrace, nn.Module):
+    """LayerNorm over the last axis: `nn.LayerNorm(use_fast_variance=False)`'s parameters and
+    operations, written out.
 
-    use_fast_variance: bool = False
+    The exact two-pass variance because DINOv2's residual streams carry large-magnitude
+    channels. Flax's general version (any axes, masks, cross-device means) costs ~12 ms of
+    tracing per call in a gradient, a third of tracing the tiny train step; these are the
+    same primitives in the same order (`tests/test_kernels.py` checks it against Flax's).
+    """
+
+    epsilon: float = 1e-6
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        c = x.shape[-1]
+        scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
+        xf = x.astype(jnp.promote_types(x.dtype, jnp.float32))  # statistics in float32
+        mean = jnp.mean(xf, axis=-1, keepdims=True)
+        var = jnp.mean(lax.square(xf - mean), axis=-1, keepdims=True)
+        y = (x - mean) * (lax.rsqrt(var + self.epsilon) * scale) + bias
+        return y.astype(jnp.result_type(x, scale, bias))
 
 
 def gelu(x: jax.Array) -> jax.Array:
