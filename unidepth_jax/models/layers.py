@@ -214,8 +214,7 @@ class Conv(ParamsWithoutRetrace, nn.Conv):
 
 
 class LayerNorm(ParamsWithoutRetrace, nn.Module):
-    """LayerNorm over the last axis: `nn.LayerNorm(use_fast_variance=False)`'s parameters and
-    operations, written out.
+    """`nn.LayerNorm(use_fast_variance=False)` over the last axis, its operations written out.
 
     The exact two-pass variance because DINOv2's residual streams carry large-magnitude
     channels. Flax's general version (any axes, masks, cross-device means) costs ~12 ms of
