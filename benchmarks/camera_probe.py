@@ -102,9 +102,10 @@ def _print_by_fov(lg: np.ndarray, lp: np.ndarray, hfov: np.ndarray) -> None:
               f"{np.sqrt(np.mean(err0**2)):9.3f} {err.mean():+9.3f}")  # fmt: skip
 
 
-def _camera_stats(sources: list, predict, limit: int) -> tuple[float, ...]:
+def _camera_stats(sources: list, predict, limit: int) -> tuple:
     """corr(log f), pred and GT log-f std, ARel_C and ARel_C0 of `predict(rgb) -> K` over
-    the first `limit` images of each source."""
+    the first `limit` images of each source, then the per-view (GT log f, predicted log f,
+    GT hFoV in degrees) arrays."""
     gt_K, pred_K, hw = [], [], []
     for src in sources:
         for b in pipeline.eval_batches(src, batch_size=16, limit=min(limit, len(src))):
