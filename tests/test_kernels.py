@@ -195,6 +195,61 @@ def test_depthwise_custom_vjp_equals_autodiff(taps):
     np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-5)
 
 
+DATA_PARALLEL_DEPTHWISE = r"""
+import re
+import jax, jax.numpy as jnp, numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from unidepth_jax.models import layers
+
+mesh = Mesh(np.array(jax.devices()), ("data",))
+x = jax.device_put(jnp.ones((4, 9, 11, 5)), NamedSharding(mesh, P("data")))
+kernel = jax.device_put(jnp.ones((7, 7, 5)), NamedSharding(mesh, P()))
+loss = lambda x, k: jnp.sum(layers._depthwise_shifts(x, k, False) ** 2)
+hlo = jax.jit(jax.grad(loss, argnums=(0, 1))).lower(x, kernel).compile().as_text()
+comps, name = {}, None  # computation name -> its lines
+for line in hlo.splitlines():
+    if line and not line.startswith(" ") and line.rstrip().endswith("{"):
+        name = line.split()[1] if line.startswith("ENTRY") else line.split()[0]
+        comps[name] = []
+    elif name:
+        comps[name].append(line)
+CALLS = r"(?:body|condition|calls|to_apply|branch_computations)=\{?(%[\w.-]+)"
+todo = {b for lines in comps.values() for b in re.findall(r"body=(%[\w.-]+)", "\n".join(lines))}
+in_loop = set()  # loop bodies and everything they call
+while todo:
+    n = todo.pop()
+    in_loop.add(n)
+    todo |= set(re.findall(CALLS, "\n".join(comps.get(n, [])))) - in_loop
+is_ar = lambda line: " all-reduce(" in line or " all-reduce-start(" in line
+print(len(in_loop), sum(is_ar(l) for n in in_loop for l in comps.get(n, [])),
+      sum(is_ar(l) for lines in comps.values() for l in lines))
+"""
+
+
+def test_depthwise_backward_all_reduces_outside_its_loop(tmp_path):
+    """On a data-parallel mesh the kernel gradient is all-reduced once, after the tap loop.
+
+    Summed over the (sharded) batch inside the loop, it was k*k collectives per layer and
+    step: over Gloo on a 2-process CPU mesh, most of a tiny-model train step.
+    """
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).parent.parent
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env["PYTHONPATH"] = f"{root}{os.pathsep}{env.get('PYTHONPATH', '')}"
+    script = tmp_path / "dp_depthwise.py"
+    script.write_text(DATA_PARALLEL_DEPTHWISE)
+    r = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+    loop_computations, in_loops, total = map(int, r.stdout.split())
+    assert loop_computations > 0  # the tap loops are there to look into
+    assert total >= 1  # the kernel gradient is all-reduced over the batch
+    assert in_loops == 0
+
+
 def test_depthwise_taps_only_on_large_maps():
     """The default CPU policy sums the 49 taps in one fusion from 128x128 positions up."""
     kernel, bias = jnp.ones((7, 7, 1, 2)), jnp.zeros((2,))

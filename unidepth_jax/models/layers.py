@@ -493,13 +493,15 @@ def _depthwise_bwd(taps, res, g):
 
     # One loop over the k*k taps rather than k*k unrolled reductions: XLA:CPU compiles one
     # reduction body instead of 49 distinct kernels per layer (README, "Cold compiles"), and
-    # each tap still reads x and g once.
+    # each tap still reads x and g once. The batch axis is summed after the loop: summed
+    # inside, a data-parallel mesh all-reduces in every iteration (k*k collectives per layer
+    # and step; on a 2-process CPU mesh over Gloo that was most of a tiny-model step).
     def tap(ij: jax.Array) -> jax.Array:
         window = lax.dynamic_slice(xp, (0, ij[0], ij[1], 0), (b, h, w, c))
-        return jnp.sum(window * g, axis=(0, 1, 2))
+        return jnp.sum(window * g, axis=(1, 2))
 
     taps = jnp.asarray([(i, j) for i in range(k) for j in range(k)], jnp.int32)
-    dk = lax.map(tap, taps).reshape(kernel.shape)
+    dk = lax.map(tap, taps).sum(axis=1).reshape(kernel.shape)
     return dx.astype(x.dtype), dk.astype(kernel.dtype)
 
 
