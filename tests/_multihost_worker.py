@@ -27,10 +27,9 @@ TOTAL_STEPS = 12
 def experiment(args: argparse.Namespace):
     """The tiny config as these tests run it, on a shallower network.
 
-    Every 2-process launch compiles the train step again in each process (JAX writes its
-    persistent cache from process 0 only and the CPU cache key differs per process), so
-    compile time is most of this test; one ViT block and one camera-level block fewer cut
-    it, and the multi-host mechanics under test do not depend on depth.
+    Compile time is much of this test (see `share_compiles`); one ViT block and one
+    camera-level block fewer cut it, and the multi-host mechanics under test do not depend
+    on depth.
     """
     from test_train import tiny_config
 
@@ -59,8 +58,29 @@ def experiment(args: argparse.Namespace):
     return c
 
 
+def share_compiles() -> None:
+    """Let process 1 use process 0's compiled programs instead of compiling them again.
+
+    JAX writes its persistent cache from process 0 only, and on CPU its cache key hashes
+    the local topology, which differs per process: every launch compiled the train step
+    again in process 1 (~40 s of this test's 2 cores per launch). Keying on the global
+    device kinds (JAX's own fallback for backends without a topology) makes the keys agree,
+    and `jax_share_binary_between_hosts` hands process 0's fresh compiles to its peer. Both
+    run the same SPMD program on their own local devices; the bitwise checks of the test
+    compare runs made this way with each other and with a 1-process restore.
+    """
+    import jax
+    from jax._src import cache_key
+
+    cache_key._hash_accelerator_config = lambda h, devices: cache_key._hash_devices(h, devices)
+    jax.config.update("jax_share_binary_between_hosts", True)
+
+
 def train(args: argparse.Namespace) -> None:
     from unidepth_jax.train.trainer import train_and_evaluate
+
+    if args.num_processes > 1:
+        share_compiles()
 
     record = Path(args.record) if args.record else None
 
