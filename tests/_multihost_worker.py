@@ -1,12 +1,13 @@
 """One process of a multi-host test run (tests/test_multihost.py); not a test itself.
 
     python tests/_multihost_worker.py train WORKDIR --num_processes=2 --process_id=0 \
-        --coordinator=127.0.0.1:PORT --record=FILE
+        --coordinator=127.0.0.1:PORT --record=FILE [--digests=FILE]
     python tests/_multihost_worker.py convert SRC_WORKDIR DST_WORKDIR --step=4 --dump=FILE
 
 `train`: the tiny config (12 steps, small datasets, checkpoints every `--checkpoint_every`) via
 `train_and_evaluate`, with jax.distributed on loopback when num_processes > 1; each host
-appends the (dataset, sample index) of every sample it reads to `--record`.
+appends the (dataset, sample index) of every sample it reads to `--record`, and process 0
+the `digest` of the params and EMA params after every step to `--digests`.
 `convert` (one process): restore SRC's checkpoint `--step` exactly as the trainer does (onto
 this process's mesh), write its params to `--dump` (npz), and save it as DST's checkpoint.
 4 CPU devices in all, split evenly over the processes: 2 per host keeps a host's local
@@ -59,15 +60,16 @@ def experiment(args: argparse.Namespace):
 
 
 def share_compiles() -> None:
-    """Let process 1 use process 0's compiled programs instead of compiling them again.
+    """Let process 1 use process 0's compiled programs instead of compiling them itself.
 
     JAX writes its persistent cache from process 0 only, and on CPU its cache key hashes
     the local topology, which differs per process: every launch compiled the train step
     again in process 1 (~40 s of this test's 2 cores per launch). Keying on the global
     device kinds (JAX's own fallback for backends without a topology) makes the keys agree,
-    and `jax_share_binary_between_hosts` hands process 0's fresh compiles to its peer. Both
-    run the same SPMD program on their own local devices; the bitwise checks of the test
-    compare runs made this way with each other and with a 1-process restore.
+    so later launches load both processes' programs from the cache, and
+    `jax_share_binary_between_hosts` hands process 0's fresh compiles of the first launch to
+    its peer (two compiles side by side on 2 cores: 80 s, one shared: 53 s). Both processes
+    run the same SPMD program, each on its own local devices.
     """
     import jax
     from jax._src import cache_key
@@ -76,7 +78,24 @@ def share_compiles() -> None:
     jax.config.update("jax_share_binary_between_hosts", True)
 
 
+def digest(leaves) -> str:
+    """sha256 over the dtype, shape and bytes of each array, in order."""
+    import hashlib
+
+    import numpy as np
+
+    h = hashlib.sha256()
+    for x in leaves:
+        x = np.ascontiguousarray(x)
+        h.update(f"{x.dtype.str}{x.shape}".encode())
+        h.update(x.tobytes())
+    return h.hexdigest()
+
+
 def train(args: argparse.Namespace) -> None:
+    import jax
+    import numpy as np
+
     from unidepth_jax.train.trainer import train_and_evaluate
 
     if args.num_processes > 1:
@@ -99,7 +118,22 @@ def train(args: argparse.Namespace) -> None:
         with record.open("a") as f:
             f.write(json.dumps(row) + "\n")
 
-    train_and_evaluate(experiment(args), args.workdir, on_batch=on_batch)
+    def local(x):
+        shard = x.addressable_shards[0].data
+        if shard.shape != x.shape:
+            raise ValueError(f"--digests needs replicated params (data mesh); got {x.sharding}")
+        return np.asarray(shard)
+
+    def on_step(step, state):
+        if not args.digests or jax.process_index() != 0:  # after jax.distributed starts
+            return
+        row = {"step": int(step)}
+        for name, tree in (("params", state.params), ("ema", state.ema_params)):
+            row[name] = digest(local(x) for x in jax.tree.leaves(tree))
+        with Path(args.digests).open("a") as f:
+            f.write(json.dumps(row) + "\n")
+
+    train_and_evaluate(experiment(args), args.workdir, on_batch=on_batch, on_step=on_step)
 
 
 def convert(args: argparse.Namespace) -> None:
@@ -137,6 +171,7 @@ def main() -> None:
     ap.add_argument("--process_id", type=int, default=0)
     ap.add_argument("--coordinator", default="")
     ap.add_argument("--record", default="")
+    ap.add_argument("--digests", default="")
     ap.add_argument("--step", type=int, default=None)
     ap.add_argument("--dump", default="")
     ap.add_argument("--checkpoint_every", type=int, default=1)

@@ -4,16 +4,17 @@ each, one global 4-device mesh) train the tiny config, and survive faults.
 One test, in phases that build on each other (each phase is a set of real processes running
 tests/_multihost_worker.py through `train_and_evaluate`):
 
-A. 2 processes train 12 steps from scratch, checkpointing every step: the reference. Each
-   process reads its own Grain shard; together they read each global batch exactly once.
+A. 2 processes train 12 steps from scratch, checkpointing every 4 steps and recording a
+   digest of the state after every step: the reference. Each process reads its own Grain
+   shard; together they read each global batch exactly once.
 B. 1 process (4 devices) restores A's step-4 checkpoint (written by 2 processes): the same
    params, bitwise; it saves it again as a single-process checkpoint.
 C. 2 processes resume from B's single-process checkpoint (checkpointing every 2 steps); one
    is killed with kill -9 after a few steps (then the other).
 D. Both restart and resume; SIGTERM to one host makes both checkpoint the same step and
-   exit 0. Every checkpoint C and D wrote equals A's of the same step bitwise (params and
-   EMA), so the single -> multi-process restore, the kill -9 resume and the preemption
-   checkpoint are all exact.
+   exit 0. Every checkpoint C and D wrote equals A's state of the same step bitwise (params
+   and EMA, by digest), so the single -> multi-process restore, the kill -9 resume and the
+   preemption checkpoint are all exact.
 """
 
 import json
@@ -28,6 +29,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from _multihost_worker import digest
 
 from unidepth_jax import checkpoints
 
@@ -52,7 +54,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _launch(env, tmp, tag, workdir, n=2, checkpoint_every=2):
+def _launch(env, tmp, tag, workdir, n=2, checkpoint_every=2, digests=False):
     """Start the n processes of one run; their output goes to tmp/<tag>_<i>.log."""
     port = _free_port()
     procs = []
@@ -61,6 +63,7 @@ def _launch(env, tmp, tag, workdir, n=2, checkpoint_every=2):
         cmd = [sys.executable, str(WORKER), "train", str(workdir), f"--num_processes={n}"]
         cmd += [f"--process_id={i}", f"--coordinator=127.0.0.1:{port}"]
         cmd += [f"--record={tmp / f'{tag}_{i}.jsonl'}", f"--checkpoint_every={checkpoint_every}"]
+        cmd += [f"--digests={tmp / f'{tag}_digests.jsonl'}"] if digests else []
         procs.append(subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT))
     return procs
 
@@ -101,10 +104,10 @@ def _state(workdir, step):
     ]
 
 
-def _assert_same_state(wa, wb, step):
-    for a, b in zip(_state(wa, step), _state(wb, step), strict=True):
-        for x, y in zip(a, b, strict=True):
-            np.testing.assert_array_equal(x, y, err_msg=f"step {step}")
+def _assert_state_is(workdir, step, want):
+    """The checkpoint of `step` in `workdir` holds the state `want` (a digests row)."""
+    params, ema = _state(workdir, step)
+    assert (digest(params), digest(ema)) == (want["params"], want["ema"]), f"step {step}"
 
 
 @pytest.mark.slow
@@ -114,12 +117,18 @@ def test_two_hosts_train_restore_kill_and_preempt(tmp_path, env):
     timings = {}
     # --- A: reference run on 2 hosts -------------------------------------------------------
     wa = tmp_path / "A"
-    procs = _launch(env, tmp_path, "A", wa, checkpoint_every=1)
+    procs = _launch(env, tmp_path, "A", wa, checkpoint_every=4, digests=True)
     assert _wait(procs, 900) == [0, 0], _tail(tmp_path, "A")
-    assert checkpoints.complete_steps(wa) == list(range(1, STEPS + 1))
+    assert checkpoints.complete_steps(wa) == [4, 8, STEPS]
     for step in (4, STEPS):  # every host wrote its part of each checkpoint
         files = sorted(p.name for p in (wa / "checkpoints" / str(step) / "data").glob("*.json"))
         assert files == ["process_0-of-2.json", "process_1-of-2.json"], files
+    # The reference states, step by step (checkpointing each step was most of A's time).
+    ref = [json.loads(x) for x in (tmp_path / "A_digests.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in ref] == list(range(1, STEPS + 1))
+    ref = {r["step"]: r for r in ref}
+    state4 = _state(wa, 4)  # the live state's digests are its checkpoint's
+    assert (digest(state4[0]), digest(state4[1])) == (ref[4]["params"], ref[4]["ema"])
     timings["A"] = time.time() - t0
 
     # Each host read its own shard; together, every global batch exactly once.
@@ -158,7 +167,7 @@ def test_two_hosts_train_restore_kill_and_preempt(tmp_path, env):
     )
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     restored = np.load(dump)
-    for k, want in enumerate(_state(wa, 4)[0]):
+    for k, want in enumerate(state4[0]):
         np.testing.assert_array_equal(restored[f"arr_{k}"], want)
     assert [p.name for p in (w1 / "checkpoints" / "4" / "data").glob("*.json")] == [
         "process_0-of-1.json"
@@ -216,12 +225,12 @@ def test_two_hosts_train_restore_kill_and_preempt(tmp_path, env):
             assert r["samples"] == a[r["step"]], (i, r["step"])
     timings["D"] = time.time() - t
 
-    # Every checkpoint written by C and D (1-host restore, kill -9 resume, preemption) equals
-    # the reference's at the same step.
+    # Every checkpoint written by C and D (1-host restore, kill -9 resume, preemption) holds
+    # the reference's state of the same step.
     written = [s for s in checkpoints.complete_steps(w1) if s > 4]
     assert written[0] == 6 and written[-1] == stop
     for s in written:
-        _assert_same_state(wa, w1, s)
+        _assert_state_is(w1, s, ref[s])
     print(
         f"\nmulti-host: killed after checkpoint {resumed_at}, SIGTERM stop at step {stop}, "
         f"bitwise checkpoints {written[0]}..{written[-1]}; phase times "

@@ -189,11 +189,13 @@ def train_and_evaluate(
     config: Any,
     workdir: str | Path,
     on_batch: Callable[[int, Mapping[str, np.ndarray]], None] | None = None,
+    on_step: Callable[[int, TrainState], None] | None = None,
 ) -> TrainState:
     """Train `config` in `workdir`, resuming from its latest checkpoint if there is one.
 
     `on_batch(step, local_batch)` (optional) sees each process's host batch of every step
-    before it goes to the devices: to audit what each host reads.
+    before it goes to the devices: to audit what each host reads. `on_step(step, state)`
+    (optional) sees the state after every step, as a checkpoint of that step would hold it.
     """
     workdir = Path(workdir)
     require_init(config)
@@ -332,6 +334,8 @@ def train_and_evaluate(
                 state, m = step_fn(state, batch)
                 step += 1
                 position = None
+                if on_step is not None:
+                    on_step(step, state)
                 bar.update(1)
                 # Every step, without stalling dispatch: step `step` is already queued when the
                 # host waits for the previous step's streak.
