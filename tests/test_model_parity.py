@@ -208,7 +208,7 @@ def test_grid_camera_head_replaces_only_the_camera_head(tiny_a):
     x = jnp.concatenate([x, x[:, ::-1, ::-1]])  # two different images
     grid = dataclasses.replace(cfg, decoder=dataclasses.replace(cfg.decoder, camera_head="grid"))
     net = UniDepthNet(grid)
-    fresh = net.init(jax.random.PRNGKey(1), x)["params"]
+    fresh = jax.jit(net.init)(jax.random.PRNGKey(1), x)["params"]  # eager: 42 s, jit: 16 s
     assert "camera_layer" not in fresh["pixel_decoder"]
     dec = dict(params["pixel_decoder"], camera_grid=fresh["pixel_decoder"]["camera_grid"])
     dec.pop("camera_layer")
@@ -230,9 +230,10 @@ def test_grid_camera_head_replaces_only_the_camera_head(tiny_a):
     assert np.abs(raw[0] - raw[1]).max() > 1e-3
     tall = jax.image.resize(x, (2, 84, 56, 3), "linear")  # another grid, same parameters
     assert np.isfinite(fwd(p2, tall)["camera_raw"]).all()
-    # Given the rays, depth is the official model's: only the camera head changed.
-    rays = jnp.asarray(_forward(cfg, params, x)["rays"])
-    official = jax.jit(lambda x: UniDepthNet(cfg).apply({"params": params}, x, rays=rays))(x)
+    # Given the official model's rays, depth is the official model's (conditioned on those
+    # rays; 1.9e-6 from its run with them given): only the camera head changed.
+    official = _forward(cfg, params, x)
+    rays = jnp.asarray(official["rays"])
     np.testing.assert_allclose(fwd(p2, x, rays)["depth"], official["depth"], rtol=1e-5)
     # A config read back from JSON has lists where the dataclass has tuples.
     back = ModelConfig.from_dict({"decoder": {"camera_head": "grid", "camera_grid": [3, 5]}})
