@@ -5,6 +5,9 @@ Official behaviour: docs/official_behaviour.md §1, §4.1.
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -56,6 +59,12 @@ class UniDepthNet(nn.Module):
 
 def init_params(cfg: ModelConfig, rng: jax.Array, batch: int = 1) -> dict:
     """Fresh parameters (official init scheme) for `cfg` at its network image shape."""
-    x = jnp.zeros((batch, *cfg.image_shape, 3), jnp.float32)
-    # Jitted: one compile instead of hundreds of eager op-by-op dispatches (~30x faster).
-    return jax.jit(lambda r: UniDepthNet(cfg).init(r, x)["params"])(rng)
+    return _init_fn(cfg, batch)(rng)
+
+
+@functools.lru_cache(maxsize=8)
+def _init_fn(cfg: ModelConfig, batch: int) -> Callable[[jax.Array], dict]:
+    """The jitted init of `cfg`, built once per config: one compile instead of hundreds of
+    eager op-by-op dispatches (~30x faster), and none for a second call with another rng."""
+    shape = (batch, *cfg.image_shape, 3)  # no array captured: it may be built under a trace
+    return jax.jit(lambda r: UniDepthNet(cfg).init(r, jnp.zeros(shape, jnp.float32))["params"])
