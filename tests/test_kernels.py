@@ -230,7 +230,7 @@ def test_depthwise_backward_all_reduces_outside_its_loop(tmp_path):
     """On a data-parallel mesh the kernel gradient is all-reduced once, after the tap loop.
 
     Summed over the (sharded) batch inside the loop, it was k*k collectives per layer and
-    step: over Gloo on a 2-process CPU mesh, most of a tiny-model train step.
+    step, 294 in the tiny train step, each a Gloo round trip on a 2-process CPU mesh.
     """
     import os
     import subprocess

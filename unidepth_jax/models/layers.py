@@ -495,7 +495,7 @@ def _depthwise_bwd(taps, res, g):
     # reduction body instead of 49 distinct kernels per layer (README, "Cold compiles"), and
     # each tap still reads x and g once. The batch axis is summed after the loop: summed
     # inside, a data-parallel mesh all-reduces in every iteration (k*k collectives per layer
-    # and step; on a 2-process CPU mesh over Gloo that was most of a tiny-model step).
+    # and step, each a round trip over Gloo on a multi-process CPU mesh).
     def tap(ij: jax.Array) -> jax.Array:
         window = lax.dynamic_slice(xp, (0, ij[0], ij[1], 0), (b, h, w, c))
         return jnp.sum(window * g, axis=(1, 2))
