@@ -191,3 +191,41 @@ def test_spheres_rest_on_the_floor_and_leave_the_rest_of_the_scene_unchanged():
     c.datasets = [dataset_entry("synthetic", spheres=2.5)]
     with pytest.raises(ValueError, match=r"datasets\[0\]\.spheres"):
         validate_data_config(c)
+
+
+def _hash_uint64_reference(ix, iy, seed):
+    """The lattice hash written with uint64 products masked to 32 bits: what every scene and
+    every number in docs/ was rendered with."""
+    m = np.uint64(0xFFFFFFFF)
+    h = (ix.astype(np.int64).astype(np.uint64) & m) * np.uint64(0x8DA6B343)
+    h ^= (iy.astype(np.int64).astype(np.uint64) & m) * np.uint64(0xD8163841)
+    h ^= np.uint64((seed * 0x9E3779B1) & 0xFFFFFFFF)
+    h &= m
+    h ^= h >> np.uint64(13)
+    h = (h * np.uint64(0x5BD1E995)) & m
+    h ^= h >> np.uint64(15)
+    return h.astype(np.float64) / 4294967296.0
+
+
+def test_texture_hash_and_noise_keep_their_values():
+    """The uint32 hash, and value noise sharing products between lattice neighbours, give the
+    bits of the uint64 form: the scenes (and every result trained on them) stay the same."""
+    from unidepth_jax.data import synthetic
+
+    rng = np.random.default_rng(0)
+    ix = np.floor(rng.uniform(-3e6, 3e6, 4096))
+    iy = np.floor(rng.uniform(-3e6, 3e6, 4096))
+    for seed in (0, 1, 12345, -7, 2**31 + 5):
+        np.testing.assert_array_equal(
+            synthetic._hash(ix, iy, seed), _hash_uint64_reference(ix, iy, seed)
+        )
+    s, t = rng.uniform(-50, 50, 4096), rng.uniform(-50, 50, 4096)
+    for scale, seed in ((0.6, 3), (0.07, 11)):
+        x, y = s / scale, t / scale
+        i, j = np.floor(x), np.floor(y)
+        fx, fy = x - i, y - j
+        fx, fy = fx * fx * (3 - 2 * fx), fy * fy * (3 - 2 * fy)
+        a, b = _hash_uint64_reference(i, j, seed), _hash_uint64_reference(i + 1, j, seed)
+        c, d = _hash_uint64_reference(i, j + 1, seed), _hash_uint64_reference(i + 1, j + 1, seed)
+        want = (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
+        np.testing.assert_array_equal(synthetic._value_noise(s, t, scale, seed), want)
