@@ -236,9 +236,17 @@ class LayerNorm(ParamsWithoutRetrace, nn.Module):
         return y.astype(jnp.result_type(x, scale, bias))
 
 
+_SQRT_HALF = math.sqrt(0.5)
+
+
 def gelu(x: jax.Array) -> jax.Array:
     """Exact (erf) GELU, as torch.nn.GELU(); Flax's default is the tanh approximation."""
-    return nn.gelu(x, approximate=False)
+    # torch's formula, x/2 * (1 + erf(x / sqrt 2)), rather than jax.nn.gelu's erfc(-x / sqrt 2):
+    # XLA expands erfc into two branches and an exp, and under autodiff keeps both. Tiny
+    # train step on XLA:CPU 107.8 -> 101.4 ms (medians of 6 interleaved rounds), the same loss
+    # to 6 digits. Below x ~ -4 the two differ by ~1e-7 absolute (erfc is the more accurate
+    # there; torch computes erf's).
+    return x * 0.5 * (1.0 + lax.erf(x * jnp.asarray(_SQRT_HALF, x.dtype)))
 
 
 class LayerScale(ParamsWithoutRetrace, nn.Module):
