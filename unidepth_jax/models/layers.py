@@ -244,8 +244,8 @@ def gelu(x: jax.Array) -> jax.Array:
     # torch's formula, x/2 * (1 + erf(x / sqrt 2)), rather than jax.nn.gelu's erfc(-x / sqrt 2):
     # XLA expands erfc into two branches and an exp, and under autodiff keeps both. Tiny
     # train step on XLA:CPU 107.8 -> 101.4 ms (medians of 6 interleaved rounds), the same loss
-    # to 6 digits. Below x ~ -4 the two differ by ~1e-7 absolute (erfc is the more accurate
-    # there; torch computes erf's).
+    # to 6 digits. The price is cancellation in 1 + erf for negative x: absolute error up to
+    # 4e-7 on [-4, 0) and 8e-7 below (erfc: 8e-8 and 2e-10), as torch's own GELU has.
     return x * 0.5 * (1.0 + lax.erf(x * jnp.asarray(_SQRT_HALF, x.dtype)))
 
 
