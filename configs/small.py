@@ -17,7 +17,7 @@ from unidepth_jax.config import load_experiment
 
 
 def get_config() -> ml_collections.ConfigDict:
-    """configs/tiny.py with 9000 steps (~28 min at the README job's 5.3 steps/s)."""
+    """configs/tiny.py with 9000 steps (27.4 min alone on 2 Zen 3 cores, compile included)."""
     config = load_experiment(Path(__file__).with_name("tiny.py"))
     config.total_steps = 9000
     config.eval_every = 1500
