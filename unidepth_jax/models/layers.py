@@ -236,17 +236,13 @@ class LayerNorm(ParamsWithoutRetrace, nn.Module):
         return y.astype(jnp.result_type(x, scale, bias))
 
 
-_SQRT_HALF = math.sqrt(0.5)
-
-
 def gelu(x: jax.Array) -> jax.Array:
     """Exact (erf) GELU, as torch.nn.GELU(); Flax's default is the tanh approximation."""
-    # torch's formula, x/2 * (1 + erf(x / sqrt 2)), rather than jax.nn.gelu's erfc(-x / sqrt 2):
-    # XLA expands erfc into two branches and an exp, and under autodiff keeps both. Tiny
-    # train step on XLA:CPU 107.8 -> 101.4 ms (medians of 6 interleaved rounds), the same loss
-    # to 6 digits. The price is cancellation in 1 + erf for negative x: absolute error up to
-    # 4e-7 on [-4, 0) and 8e-7 below (erfc: 8e-8 and 2e-10), as torch's own GELU has.
-    return x * 0.5 * (1.0 + lax.erf(x * jnp.asarray(_SQRT_HALF, x.dtype)))
+    # Not torch's own formula x/2 (1 + erf(x / sqrt 2)), which made the tiny train step ~6 %
+    # faster on XLA:CPU: with it the README's main job ended at held-out ARel_C 0.1718 and
+    # 0.1745 (seeds 0, 1), against 0.1661 +- 0.0028 over three seeds of this form (README,
+    # "The tiny training loop").
+    return nn.gelu(x, approximate=False)
 
 
 class LayerScale(ParamsWithoutRetrace, nn.Module):
