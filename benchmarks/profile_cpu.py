@@ -108,25 +108,12 @@ def main() -> None:
             t0 = time.perf_counter()
             jax.block_until_ready(compiled(params, x))
             wall = time.perf_counter() - t0
-        trace = next(Path(d).rglob("*.xplane.pb"))
-        data = jax.profiler.ProfileData.from_file(str(trace))
+        # Per op kind inside a module (e.g. ".../mlp/fc1/convert_element_type ::
+        # wrapped_convert"): finds work such as weight conversions that a module total hides.
+        per_module, per_op, unmapped = op_seconds(
+            d, names, lambda op_name, depth: module_of(op_name, depth or args.depth)
+        )
 
-    per_module: collections.Counter[str] = collections.Counter()
-    # Per op kind inside a module (e.g. ".../mlp/fc1/convert_element_type :: wrapped_convert"):
-    # finds work such as weight conversions that a module total hides.
-    per_op: collections.Counter[str] = collections.Counter()
-    unmapped = 0.0
-    for plane in data.planes:
-        for line in plane.lines:
-            if not line.name.startswith("tf_XLAEigen"):
-                continue
-            for ev in line.events:
-                if ev.name in names:
-                    per_module[module_of(names[ev.name], args.depth)] += ev.duration_ns / 1e9
-                    op = f"{module_of(names[ev.name], 99)} :: {ev.name.split('.')[0]}"
-                    per_op[op] += ev.duration_ns / 1e9
-                elif not ev.name.startswith(("ThunkExecutor", "SlinkyThreadPool")):
-                    unmapped += ev.duration_ns / 1e9
     total = sum(per_module.values()) + unmapped
     shape = "x".join(map(str, cfg.image_shape))
     print(f"{args.config} {args.matmul} {shape}: traced forward {wall:.2f} s wall, ", end="")
