@@ -47,6 +47,13 @@ log-f loss), no UniDepth part: how much of the field of view the pixels give awa
 length has correlation rho with the GT's (Gaussian noise, the best centre and shrinkage for
 each rho, principal point at the best constant), against the best constant camera: how well
 a head must read the field of view before ARel_C reaches a given fraction of ARel_C0.
+`--scale` (with `--ckpt`): where each held-out image's metric scale goes wrong. With the GT
+camera given (and again with the predicted one), the per-image log scale error (median of
+log pred - log GT depth over the valid pixels), its spread, and how much of it the scene's
+own hidden scale explains: the camera height (1.0-1.8 m indoors; replayed from the scene's
+random stream) and, indoors, the room height. delta1 is printed as predicted, after
+removing the part of each image's scale error that a linear fit on log camera height
+explains, and after a per-image median scale (the ceiling any scale correction can reach).
 `--set key=value` (repeatable) overrides the config, e.g. `data.augment.crop_mode=none`, or
 `--set 'data.datasets.*.oblique_deg=(30,60)'` (every training dataset).
 """
@@ -119,6 +126,75 @@ def _camera_stats(sources: list, predict, limit: int) -> tuple:
     const = float(np.mean(M.camera_metrics(K, M.best_constant_camera(K, hw))["ARel_C"]))
     hfov = np.degrees(2 * np.arctan(np.array([w for _, w in hw]) / (2 * K[:, 0, 0])))
     return corr, float(lp.std()), float(lg.std()), arel, const, (lg, lp, hfov)
+
+
+def probe_scale(ckpt: str, config: object, limit: int) -> None:
+    """Print, per held-out dataset, how far each image's metric scale is off and why."""
+    model = UniDepthV1.from_pretrained(ckpt)
+    print(f"{'dataset':17s} {'camera':6s} {'std s':>6s} {'corr(s,log h)':>13s} "
+          f"{'R2 h':>5s} {'R2 h+room':>9s} {'+pitch':>6s} {'corr(s,log f)':>13s} "
+          f"{'slope m':>7s} {'d1':>6s} {'d1 -h':>6s} {'d1 si':>6s}")  # fmt: skip
+    for name, src in pipeline.make_eval_sources(config.data).items():
+        hidden = np.array([_hidden_scale(src, i) for i in range(min(limit, len(src)))])
+        for camera in ("GT", "pred"):
+            s, d1, d1_si, errs, lf, lm = _scale_errors(model, src, limit, camera == "GT")
+            lh = np.log(hidden[:, 0])
+            r2_h = _r2(s, lh[:, None])
+            room = hidden[:, 1]
+            both = np.stack([lh, np.log(room)], 1) if np.all(room > 0) else lh[:, None]
+            r2_both = _r2(s, both)
+            r2_pitch = _r2(s, np.column_stack([both, hidden[:, 2]]))
+            # Remove the height-explained part of each image's scale, then re-score delta1.
+            a = np.polyfit(lh, s, 1)
+            fix = np.polyval(a, lh) - s.mean()
+            d1_h = float(np.mean([np.mean(np.abs(e - f) < np.log(1.25)) for e, f in
+                                  zip(errs, fix, strict=True)]))  # fmt: skip
+            corr, corr_f = (float(np.corrcoef(s, v)[0, 1]) for v in (lh, lf))
+            slope = np.polyfit(lm, s, 1)[0]
+            print(f"{name:17s} {camera:6s} {s.std():6.3f} {corr:13.3f} {r2_h:5.2f} "
+                  f"{r2_both:9.2f} {r2_pitch:6.2f} {corr_f:13.3f} "
+                  f"{slope:+7.2f} {d1:6.3f} {d1_h:6.3f} {d1_si:6.3f}")  # fmt: skip
+
+
+def _hidden_scale(src: object, index: int) -> tuple[float, float, float]:
+    """(camera height, room height or 0, pitch in degrees, + looks down) of a synthetic
+    view, replayed from its random stream exactly as `SyntheticScenes.__getitem__` draws
+    them (no rendering)."""
+    from unidepth_jax.data import synthetic as S
+
+    rng = np.random.default_rng([S._STREAM, src.seed, S._SPLITS[src.split], index])
+    kind = src.scene if src.scene != "mixed" else S.SCENES[int(rng.integers(2))]
+    h, w = src.image_size
+    S._random_intrinsics(rng, h, w, src.hfov_deg)
+    build = S._build_room if kind == "indoor" else S._build_street
+    scene, R, origin = build(rng, oblique_deg=src.oblique_deg)
+    room = float(scene.room[1]) if scene.room is not None else 0.0
+    return float(origin[1]), room, float(np.degrees(np.arcsin(-R[1, 2])))
+
+
+def _scale_errors(model, src: object, limit: int, given: bool) -> tuple:
+    """Per-image log scale errors (N,), mean delta1, mean median-scaled delta1, and each image's
+    valid log errors (a list) and GT log focal lengths (N,), with the GT camera `given` or
+    the predicted one."""
+    s, d1, d1_si, errs, lf, lm = [], [], [], [], [], []
+    for b in pipeline.eval_batches(src, batch_size=16, limit=min(limit, len(src))):
+        out = model.infer(b["rgb"], b["K"] if given else None)
+        lf += list(np.log(b["K"][:, 0, 0]))
+        for pred, gt, m in zip(out["depth"], b["depth"], b["eval_mask"], strict=True):
+            e = np.log(np.maximum(pred[m], 1e-6)) - np.log(gt[m])
+            s.append(float(np.median(e)))
+            d1.append(float(np.mean(np.abs(e) < np.log(1.25))))
+            d1_si.append(float(np.mean(np.abs(e - s[-1]) < np.log(1.25))))
+            errs.append(e)
+            lm.append(float(np.median(np.log(gt[m]))))
+    return np.array(s), float(np.mean(d1)), float(np.mean(d1_si)), errs, np.array(lf), np.array(lm)
+
+
+def _r2(y: np.ndarray, x: np.ndarray) -> float:
+    """Share of the variance of `y` a least-squares linear fit on the columns of `x` explains."""
+    a = np.column_stack([x, np.ones(len(y))])
+    res = y - a @ np.linalg.lstsq(a, y, rcond=None)[0]
+    return float(1.0 - res.var() / y.var())
 
 
 def _log_focal(K, hw: tuple[int, int]) -> jax.Array:
@@ -592,12 +668,15 @@ def main() -> None:
     ap.add_argument("--head-fit", type=int, default=0, help="train views for --head-fit")
     ap.add_argument("--cnn", default="", help="a read-out of the images alone: mean|flatten|vit")
     ap.add_argument("--variants", default="official,linear", help="--head-fit heads")
+    ap.add_argument("--scale", action="store_true", help="with --ckpt: per-image scale errors")
     ap.add_argument("--goal", action="store_true", help="ARel_C reachable at each corr(log f)")
     ap.add_argument("--set", action="append", default=[], help="config override key=value")
     args = ap.parse_args()
     config = load_experiment(args.config)
     _override(config, args.set)
-    if args.ckpt:
+    if args.ckpt and args.scale:
+        probe_scale(args.ckpt, config, args.limit)
+    elif args.ckpt:
         probe_checkpoint(args.ckpt, config, args.limit)
     if args.overfit:
         overfit(config, [float(v) for v in args.lr.split(",")], args.steps, args.batch, args.crop)
