@@ -167,6 +167,7 @@ def op_seconds(
                     per_op[f"{label(names[ev.name], 99)} :: {ev.name.split('.')[0]}"] += sec
                 elif not ev.name.startswith(("ThunkExecutor", "SlinkyThreadPool")):
                     unmapped += sec
+                    per_op[f"(no module) :: {ev.name.split('.')[0]}"] += sec
     return per, per_op, unmapped
 
 

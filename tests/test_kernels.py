@@ -52,6 +52,32 @@ def test_forced_kernels_match_official(variant, name, case, request):
     assert max(errs.values()) < PARITY_TOL, errs
 
 
+def test_bfloat16_head_loop_stays_near_float32(tiny_a):
+    """The CPU head loop in bf16 mode (bf16 logits rounded after a float32-output dot, the
+    softmax in float32) is low precision, yet the same attention and the same model."""
+    q, k, v = (
+        jax.random.normal(s, (1, 300, 3, 16)) for s in jax.random.split(jax.random.key(0), 3)
+    )
+    bf16 = layers.Policy(matmul_dtype="bfloat16", head_loop_min_logits=0)
+    exact = layers.softmax_attention(q, k, v, layers.Policy(attention="xla"))
+    err = float(jnp.abs(layers.softmax_attention(q, k, v, bf16) - exact).max())
+    assert 1e-4 < err < 2e-2, err
+    cfg, params = tiny_a
+    cfg = dataclasses.replace(cfg, matmul_dtype="bfloat16")
+    z = load_npz("tiny_a", "ed_b2_70x84.npz")
+    x = jnp.asarray(nhwc(z["image"]))
+    loop = _forward(
+        cfg, params, x, dataclasses.replace(layers.policy_for(cfg), head_loop_min_logits=0)
+    )
+    xla = _forward(cfg, params, x, dataclasses.replace(layers.policy_for(cfg), attention="xla"))
+    vs_f32, vs_xla = rel_err(loop["depth"], z["depth"][:, 0]), rel_err(loop["depth"], xla["depth"])
+    print(f"\nbf16 head loop: attention max abs err {err:.1e}, depth vs float32 {vs_f32:.1e}, "
+          f"vs bf16 XLA attention {vs_xla:.1e}")  # fmt: skip
+    # The tiny random-weight model amplifies bf16 rounding: its default bf16 path is already
+    # 3.7-5.5e-2 off float32 here (max error); a broken softmax would be O(1) off.
+    assert 1e-4 < vs_f32 < 1e-1 and vs_xla < 5e-2
+
+
 def test_policy_selection():
     """ "auto" picks the backend's family; cuDNN attention only with bf16 operands."""
     from unidepth_jax.config import ModelConfig

@@ -292,7 +292,14 @@ class PlainMlp(nn.Module):
 def _attend_one_head(q: jax.Array, k: jax.Array, v: jax.Array, policy: Policy) -> jax.Array:
     """(B, Tq, d) x (B, Tk, d) -> (B, Tq, d); softmax normalisation applied to the output."""
     logits = policy.einsum("bqd,bkd->bqk", q, k)
-    e = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
+    if policy.low_precision:
+        # bf16 logits, as q @ k^T returns them under torch.autocast (only the softmax runs in
+        # float32): the softmax pass is memory-bound and reads half the bytes. Rounded after a
+        # float32-output dot, because XLA:CPU computes a bf16-output dot by upcasting its
+        # operands to float32 (2.5x slower; benchmarks/attention_cpu.py).
+        logits = logits.astype(jnp.bfloat16)
+    shifted = logits - jnp.max(logits, axis=-1, keepdims=True)
+    e = jnp.exp(shifted.astype(jnp.float32))
     return policy.einsum("bqk,bkd->bqd", e, v) / jnp.sum(e, axis=-1, keepdims=True)
 
 
