@@ -53,7 +53,9 @@ log pred - log GT depth over the valid pixels), its spread, and how much of it t
 own hidden scale explains: the camera height (1.0-1.8 m indoors; replayed from the scene's
 random stream) and, indoors, the room height. delta1 is printed as predicted, after
 removing the part of each image's scale error that a linear fit on log camera height
-explains, and after a per-image median scale (the ceiling any scale correction can reach).
+explains, after a per-image median scale (the ceiling any scale correction can reach), and
+with each image's scale error set to what the hidden height alone forces on a reader that
+assumes the mean height ("h only": what the data allows these depth shapes).
 `--set key=value` (repeatable) overrides the config, e.g. `data.augment.crop_mode=none`, or
 `--set 'data.datasets.*.oblique_deg=(30,60)'` (every training dataset).
 """
@@ -133,7 +135,7 @@ def probe_scale(ckpt: str, config: object, limit: int) -> None:
     model = UniDepthV1.from_pretrained(ckpt)
     print(f"{'dataset':17s} {'camera':6s} {'std s':>6s} {'corr(s,log h)':>13s} "
           f"{'R2 h':>5s} {'R2 h+room':>9s} {'+pitch':>6s} {'corr(s,log f)':>13s} "
-          f"{'slope m':>7s} {'d1':>6s} {'d1 -h':>6s} {'d1 si':>6s}")  # fmt: skip
+          f"{'slope m':>7s} {'d1':>6s} {'d1 -h':>6s} {'d1 si':>6s} {'d1 h only':>9s}")  # fmt: skip
     for name, src in pipeline.make_eval_sources(config.data).items():
         hidden = np.array([_hidden_scale(src, i) for i in range(min(limit, len(src)))])
         for camera in ("GT", "pred"):
@@ -149,11 +151,16 @@ def probe_scale(ckpt: str, config: object, limit: int) -> None:
             fix = np.polyval(a, lh) - s.mean()
             d1_h = float(np.mean([np.mean(np.abs(e - f) < np.log(1.25)) for e, f in
                                   zip(errs, fix, strict=True)]))  # fmt: skip
+            # The same depth shapes with only the error the hidden height forces on a reader
+            # that assumes the mean height (log mean h - log h), every other scale exact.
+            forced = lh.mean() - lh
+            d1_forced = float(np.mean([np.mean(np.abs(e - si + f) < np.log(1.25)) for e, si, f in
+                                       zip(errs, s, forced, strict=True)]))  # fmt: skip
             corr, corr_f = (float(np.corrcoef(s, v)[0, 1]) for v in (lh, lf))
             slope = np.polyfit(lm, s, 1)[0]
             print(f"{name:17s} {camera:6s} {s.std():6.3f} {corr:13.3f} {r2_h:5.2f} "
                   f"{r2_both:9.2f} {r2_pitch:6.2f} {corr_f:13.3f} "
-                  f"{slope:+7.2f} {d1:6.3f} {d1_h:6.3f} {d1_si:6.3f}")  # fmt: skip
+                  f"{slope:+7.2f} {d1:6.3f} {d1_h:6.3f} {d1_si:6.3f} {d1_forced:9.3f}")  # fmt: skip
 
 
 def _hidden_scale(src: object, index: int) -> tuple[float, float, float]:
