@@ -58,11 +58,22 @@ def module_of(op_name: str, depth: int) -> str:
 
 
 def op_modules(hlo_text: str) -> dict[str, str]:
-    """HLO instruction name -> its metadata op_name, for every instruction that has one."""
+    """HLO instruction name -> its metadata op_name, for every instruction that has one; a
+    fusion XLA built without one (e.g. a convert it added) takes the op_name of the last
+    instruction with one in its fused computation."""
     out = {}
     pat = re.compile(r"^\s*(?:ROOT )?%?([\w.\-]+) = .*?metadata=\{op_name=\"([^\"]+)\"", re.M)
     for m in pat.finditer(hlo_text):
         out[m.group(1)] = m.group(2)
+    inner = {}  # computation name -> last op_name in its body
+    for m in re.finditer(r"^%?([\w.\-]+) \(.*?\{\n(.*?)^\}", hlo_text, re.M | re.S):
+        names = re.findall(r'op_name="([^"]+)"', m.group(2))
+        if names:
+            inner[m.group(1)] = names[-1]
+    fusion = re.compile(r"^\s*(?:ROOT )?%?([\w.\-]+) = .*?calls=%?([\w.\-]+)", re.M)
+    for m in fusion.finditer(hlo_text):
+        if m.group(1) not in out and m.group(2) in inner:
+            out[m.group(1)] = inner[m.group(2)]
     return out
 
 
