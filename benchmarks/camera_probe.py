@@ -80,6 +80,7 @@ from unidepth_jax import UniDepthV1, geometry, losses  # noqa: E402
 from unidepth_jax import metrics as M  # noqa: E402
 from unidepth_jax.config import ModelConfig, load_experiment  # noqa: E402
 from unidepth_jax.data import pipeline  # noqa: E402
+from unidepth_jax.data.synthetic import SyntheticScenes  # noqa: E402
 from unidepth_jax.models.unidepth import UniDepthNet  # noqa: E402
 
 
@@ -137,6 +138,8 @@ def probe_scale(ckpt: str, config: object, limit: int) -> None:
           f"{'R2 h':>5s} {'R2 h+room':>9s} {'+pitch':>6s} {'corr(s,log f)':>13s} "
           f"{'slope m':>7s} {'d1':>6s} {'d1 -h':>6s} {'d1 si':>6s} {'d1 h only':>9s}")  # fmt: skip
     for name, src in pipeline.make_eval_sources(config.data).items():
+        if not isinstance(src, SyntheticScenes):
+            sys.exit(f"--scale replays the built-in synthetic scenes; {name} is {src!r}")
         hidden = np.array([_hidden_scale(src, i) for i in range(min(limit, len(src)))])
         for camera in ("GT", "pred"):
             s, d1, d1_si, errs, lf, lm = _scale_errors(model, src, limit, camera == "GT")
