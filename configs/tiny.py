@@ -60,6 +60,10 @@ def get_config() -> ml_collections.ConfigDict:
     config.optimizer.lr_encoder = 1e-4
     config.ema.warmup_updates = 50
     config.ema.tau_updates = 20
+    # A 50-update (500-step) window instead of the official ~200 updates: that one averaged
+    # over the whole of this run while the network was still improving, and lost 2.2 SI_log
+    # and 0.034 delta1 over three seeds (docs/camera_learning.md §17).
+    config.ema.decay = 0.98
     config.grad_accum_steps = 1
     config.compute_dtype = "float32"
 
