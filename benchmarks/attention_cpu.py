@@ -6,9 +6,11 @@
 Times `layers.softmax_attention` with the CPU policy for the encoder's self-attention (ViT-S:
 6 heads, ViT-L: 16 heads, 1453 tokens at 462x616, head dim 64) and a decoder aggregation
 (1452 queries, 5808 keys, one 512-wide head), in float32 and in bf16 mode, with the bf16 error
-against float32. Then why bf16 mode rounds the logits after a float32-output dot instead of
-asking the dot for bf16: XLA:CPU computes a bf16-output dot by upcasting its operands to
-float32, which the last lines show (time and whether the compiled HLO has float32 operands).
+against float32. Then the head loop with each head's queries in 1-4 blocks
+(`Policy.head_loop_query_blocks`, default 2). Then why bf16 mode keeps float32-output logits
+instead of asking the dot for bf16: XLA:CPU computes a bf16-output dot by upcasting its
+operands to float32, which the last lines show (time and whether the compiled HLO has float32
+operands).
 Medians over interleaved rounds: this shared machine's speed drifts by up to 2x in minutes.
 """
 
@@ -69,6 +71,29 @@ def attention(rounds: int) -> None:
         print(f"{shape:20s} {ms[shape, 'float32']:10.2f} {ms[shape, 'bfloat16']:8.2f} {err:16.4f}")
 
 
+def query_blocks(rounds: int) -> None:
+    """The head loop with each head's queries split into 1-4 blocks, float32 and bf16."""
+    fns, args = {}, {}
+    blocks = (1, 2, 3, 4)
+    for shape, (tq, tk, h, d) in SHAPES.items():
+        ks = jax.random.split(jax.random.PRNGKey(0), 3)
+        q = jax.random.normal(ks[0], (1, tq, h, d))
+        k, v = (jax.random.normal(kk, (1, tk, h, d)) for kk in ks[1:])
+        for prec in ("float32", "bfloat16"):
+            for n in blocks:
+                policy = layers.Policy(matmul_dtype=prec, head_loop_query_blocks=n)
+                fns[shape, prec, n] = jax.jit(
+                    lambda q, k, v, p=policy: layers.softmax_attention(q, k, v, p)
+                )
+                args[shape, prec, n] = (q, k, v)
+    ms = _median_ms(fns, args, rounds)
+    print(f"\n{'query blocks: ms':28s} " + " ".join(f"{n:>7d}" for n in blocks))
+    for shape in SHAPES:
+        for prec in ("float32", "bfloat16"):
+            row = " ".join(f"{ms[shape, prec, n]:7.2f}" for n in blocks)
+            print(f"{shape + ' ' + prec:28s} {row}")
+
+
 def dot_outputs(rounds: int) -> None:
     """A bf16 x bf16 logits dot with float32 and with bf16 output, and float32 x float32."""
     a = jax.random.normal(jax.random.PRNGKey(0), (1453, 64)).astype(jnp.bfloat16)
@@ -97,6 +122,7 @@ def main() -> None:
     args = ap.parse_args()
     print(f"jax {jax.__version__}, backend {jax.default_backend()}, {jax.device_count()} device(s)")
     attention(args.rounds)
+    query_blocks(args.rounds)
     dot_outputs(args.rounds)
 
 

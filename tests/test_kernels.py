@@ -19,6 +19,7 @@ from unidepth_jax.models.unidepth import UniDepthNet
 FORCED = {
     "gpu": dict(kernels="gpu"),
     "tpu": dict(kernels="tpu"),
+    # Its query blocks (2 by default) leave padded rows at the fixtures' odd token counts.
     "cpu_head_loop": dict(policy=layers.Policy(head_loop_min_logits=0)),
     # The depthwise 7x7 as one fusion of its 49 taps, which by default only large maps take.
     "cpu_depthwise_taps": dict(policy=layers.Policy(depthwise_taps_min_positions=0)),
@@ -53,8 +54,8 @@ def test_forced_kernels_match_official(variant, name, case, request):
 
 
 def test_bfloat16_head_loop_stays_near_float32(tiny_a):
-    """The CPU head loop in bf16 mode (bf16 logits rounded after a float32-output dot, the
-    softmax in float32) is low precision, yet the same attention and the same model."""
+    """The CPU head loop in bf16 mode (float32 logits and softmax, the weights rounded to bf16
+    for the second matmul) is low precision, yet the same attention and the same model."""
     q, k, v = (
         jax.random.normal(s, (1, 300, 3, 16)) for s in jax.random.split(jax.random.key(0), 3)
     )
@@ -71,11 +72,14 @@ def test_bfloat16_head_loop_stays_near_float32(tiny_a):
     )
     xla = _forward(cfg, params, x, dataclasses.replace(layers.policy_for(cfg), attention="xla"))
     vs_f32, vs_xla = rel_err(loop["depth"], z["depth"][:, 0]), rel_err(loop["depth"], xla["depth"])
+    xla_f32 = rel_err(xla["depth"], z["depth"][:, 0])
     print(f"\nbf16 head loop: attention max abs err {err:.1e}, depth vs float32 {vs_f32:.1e}, "
-          f"vs bf16 XLA attention {vs_xla:.1e}")  # fmt: skip
-    # The tiny random-weight model amplifies bf16 rounding: its default bf16 path is already
-    # 3.7-5.5e-2 off float32 here (max error); a broken softmax would be O(1) off.
-    assert 1e-4 < vs_f32 < 1e-1 and vs_xla < 5e-2
+          f"vs bf16 XLA attention {vs_xla:.1e}, XLA vs float32 {xla_f32:.1e}")  # fmt: skip
+    # The tiny random-weight model amplifies bf16 rounding: XLA's bf16 attention is already
+    # 5.5e-2 off float32 here (max error); a broken softmax would be O(1) off. The head loop
+    # keeps its logits and softmax in float32, so it must be at least as close to float32
+    # (2.9e-2; the two bf16 paths differ by 6.9e-2, their errors having opposite signs).
+    assert 1e-4 < vs_f32 < 1e-1 and vs_f32 < xla_f32
 
 
 def test_policy_selection():

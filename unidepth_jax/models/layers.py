@@ -62,6 +62,9 @@ class Policy:
     attention: str = "head_loop"
     # "head_loop" runs heads one at a time only above this many logits per head.
     head_loop_min_logits: int = 256 * 256
+    # ... and each head's queries in this many blocks (2 was fastest for the released
+    # encoders' shapes on a 2-core CPU, float32 and bf16; see `_head_loop_attention`).
+    head_loop_query_blocks: int = 2
     depthwise: str = "shifts"
     # "shifts" sums the 49 taps in one fusion on maps of at least this many positions
     # (below it, a loop over the kernel rows; see `_depthwise_shifts`).
@@ -291,26 +294,41 @@ class PlainMlp(nn.Module):
 
 def _attend_one_head(q: jax.Array, k: jax.Array, v: jax.Array, policy: Policy) -> jax.Array:
     """(B, Tq, d) x (B, Tk, d) -> (B, Tq, d); softmax normalisation applied to the output."""
+    # float32 logits in both precisions: XLA:CPU computes a bf16-output dot by upcasting its
+    # operands to float32 (2.5x slower; benchmarks/attention_cpu.py), and rounding them
+    # after the dot costs a pass over the logits that keeping them float32 saves.
     logits = policy.einsum("bqd,bkd->bqk", q, k)
+    e = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
     if policy.low_precision:
-        # bf16 logits, as q @ k^T returns them under torch.autocast (only the softmax runs in
-        # float32): the softmax pass is memory-bound and reads half the bytes. Rounded after a
-        # float32-output dot, because XLA:CPU computes a bf16-output dot by upcasting its
-        # operands to float32 (2.5x slower; benchmarks/attention_cpu.py).
-        logits = logits.astype(jnp.bfloat16)
-    shifted = logits - jnp.max(logits, axis=-1, keepdims=True)
-    e = jnp.exp(shifted.astype(jnp.float32))
-    return policy.einsum("bqk,bkd->bqd", e, v) / jnp.sum(e, axis=-1, keepdims=True)
+        # The weights as the second matmul reads them, written once in bf16 by the exp
+        # fusion; the sum below is of these rounded weights, accumulated in float32.
+        e = e.astype(jnp.bfloat16)
+    denom = jnp.sum(e, axis=-1, keepdims=True, dtype=jnp.float32)
+    return policy.einsum("bqk,bkd->bqd", e, v) / denom
 
 
 def _head_loop_attention(q: jax.Array, k: jax.Array, v: jax.Array, policy: Policy) -> jax.Array:
     # The (B, H, Tq, Tk) logits of all heads at once are memory-bound on CPU (ViT-L at
     # 462x616: 135 MB per layer); a loop over heads keeps each head's logits in cache and
-    # runs 2x faster. Normalising the (Tq, d) output instead of the (Tq, Tk) weights saves
-    # one more pass over the logits.
-    scale = 1.0 / math.sqrt(q.shape[-1])
-    qh, kh, vh = (jnp.moveaxis(t, 2, 0) for t in (q * scale, k, v))
-    out = jax.lax.map(lambda a: _attend_one_head(*a, policy).astype(q.dtype), (qh, kh, vh))
+    # runs 2x faster; splitting each head's queries into `head_loop_query_blocks` blocks
+    # takes another 4-6 % off the encoders' attention in float32 and ~30 % in bf16 on a 2-core
+    # Zen 5 (benchmarks/attention_cpu.py). Normalising the (Tq, d) output instead of the
+    # (Tq, Tk) weights saves one more pass over the logits.
+    b, tq, h, d = q.shape
+    nb = max(1, min(policy.head_loop_query_blocks, tq))
+    bq = -(-tq // nb)
+    # (H, nb, B, bq, d); the padded query rows (zeros) are computed and dropped.
+    qh = jnp.moveaxis(q * (1.0 / math.sqrt(d)), 2, 0)
+    qh = jnp.pad(qh, ((0, 0), (0, 0), (0, nb * bq - tq), (0, 0)))
+    qh = jnp.moveaxis(qh.reshape(h, b, nb, bq, d), 2, 1)
+    kh, vh = (jnp.moveaxis(t, 2, 0) for t in (k, v))
+
+    def head(args: tuple[jax.Array, jax.Array, jax.Array]) -> jax.Array:
+        qs, kk, vv = args
+        return jax.lax.map(lambda qb: _attend_one_head(qb, kk, vv, policy).astype(q.dtype), qs)
+
+    out = jax.lax.map(head, (qh, kh, vh))  # (H, nb, B, bq, d)
+    out = jnp.moveaxis(out, 2, 1).reshape(h, b, nb * bq, d)[:, :, :tq]
     return jnp.moveaxis(out, 0, 2)
 
 
