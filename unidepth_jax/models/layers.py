@@ -317,19 +317,21 @@ def _head_loop_attention(q: jax.Array, k: jax.Array, v: jax.Array, policy: Polic
     b, tq, h, d = q.shape
     nb = max(1, min(policy.head_loop_query_blocks, tq))
     bq = -(-tq // nb)
-    # (H, nb, B, bq, d); the padded query rows (zeros) are computed and dropped.
+    # (H * nb, B, bq, d), head-major; the padded query rows (zeros) are computed and dropped.
     qh = jnp.moveaxis(q * (1.0 / math.sqrt(d)), 2, 0)
     qh = jnp.pad(qh, ((0, 0), (0, 0), (0, nb * bq - tq), (0, 0)))
-    qh = jnp.moveaxis(qh.reshape(h, b, nb, bq, d), 2, 1)
+    qh = jnp.moveaxis(qh.reshape(h, b, nb, bq, d), 2, 1).reshape(h * nb, b, bq, d)
     kh, vh = (jnp.moveaxis(t, 2, 0) for t in (k, v))
 
-    def head(args: tuple[jax.Array, jax.Array, jax.Array]) -> jax.Array:
-        qs, kk, vv = args
-        return jax.lax.map(lambda qb: _attend_one_head(qb, kk, vv, policy).astype(q.dtype), qs)
+    # One loop over (head, block) pairs: nested loops cost ViT-L ~1.3 s more to compile.
+    def block(args: tuple[jax.Array, jax.Array]) -> jax.Array:
+        i, qb = args
+        kk, vv = (lax.dynamic_index_in_dim(t, i // nb, keepdims=False) for t in (kh, vh))
+        return _attend_one_head(qb, kk, vv, policy).astype(q.dtype)
 
-    out = jax.lax.map(head, (qh, kh, vh))  # (H, nb, B, bq, d)
-    out = jnp.moveaxis(out, 2, 1).reshape(h, b, nb * bq, d)[:, :, :tq]
-    return jnp.moveaxis(out, 0, 2)
+    out = jax.lax.map(block, (jnp.arange(h * nb), qh))
+    out = jnp.moveaxis(out.reshape(h, nb, b, bq, d), 2, 1).reshape(h, b, nb * bq, d)
+    return jnp.moveaxis(out[:, :, :tq], 0, 2)
 
 
 def _xla_attention(q: jax.Array, k: jax.Array, v: jax.Array, policy: Policy) -> jax.Array:
