@@ -323,7 +323,8 @@ def _head_loop_attention(q: jax.Array, k: jax.Array, v: jax.Array, policy: Polic
     qh = jnp.moveaxis(qh.reshape(h, b, nb, bq, d), 2, 1).reshape(h * nb, b, bq, d)
     kh, vh = (jnp.moveaxis(t, 2, 0) for t in (k, v))
 
-    # One loop over (head, block) pairs: nested loops cost ViT-L ~1.3 s more to compile.
+    # One loop over (head, block) pairs: 24 ViT-L-sized calls compile in 0.62 s this way,
+    # 0.80-0.97 s as nested loops (0.46-0.54 s for the loop over heads alone).
     def block(args: tuple[jax.Array, jax.Array]) -> jax.Array:
         i, qb = args
         kk, vv = (lax.dynamic_index_in_dim(t, i // nb, keepdims=False) for t in (kh, vh))
