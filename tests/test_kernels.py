@@ -19,7 +19,7 @@ from unidepth_jax.models.unidepth import UniDepthNet
 FORCED = {
     "gpu": dict(kernels="gpu"),
     "tpu": dict(kernels="tpu"),
-    # Its query blocks (2 by default) leave padded rows at the fixtures' odd token counts.
+    # Its query blocks (2 by default) leave a padded row at tiny_a's 31 encoder tokens.
     "cpu_head_loop": dict(policy=layers.Policy(head_loop_min_logits=0)),
     # The depthwise 7x7 as one fusion of its 49 taps, which by default only large maps take.
     "cpu_depthwise_taps": dict(policy=layers.Policy(depthwise_taps_min_positions=0)),
