@@ -75,11 +75,10 @@ def test_bfloat16_head_loop_stays_near_float32(tiny_a):
     xla_f32 = rel_err(xla["depth"], z["depth"][:, 0])
     print(f"\nbf16 head loop: attention max abs err {err:.1e}, depth vs float32 {vs_f32:.1e}, "
           f"vs bf16 XLA attention {vs_xla:.1e}, XLA vs float32 {xla_f32:.1e}")  # fmt: skip
-    # The tiny random-weight model amplifies bf16 rounding: XLA's bf16 attention is already
-    # 5.5e-2 off float32 here (max error); a broken softmax would be O(1) off. The head loop
-    # keeps its logits and softmax in float32, so it must be at least as close to float32
-    # (2.9e-2; the two bf16 paths differ by 6.9e-2, their errors having opposite signs).
-    assert 1e-4 < vs_f32 < 1e-1 and vs_f32 < xla_f32
+    # The tiny random-weight model amplifies bf16 rounding: the head loop and XLA's bf16
+    # attention are both ~2e-2 off float32 here (max error; 2.2e-2 and 2.3e-2) and 2.1e-2
+    # from each other; a broken softmax would be O(1) off, bf16 not applied ~1e-7.
+    assert 1e-4 < vs_f32 < 5e-2 and 1e-4 < xla_f32 < 5e-2 and vs_xla < 5e-2
 
 
 def test_policy_selection():
@@ -313,3 +312,22 @@ def test_layernorm_is_flax_layernorm_bitwise(dtype):
         for a, b in zip(jax.tree.leaves(f(ref)), jax.tree.leaves(f(ours)), strict=True):
             assert a.dtype == b.dtype
             np.testing.assert_array_equal(np.asarray(a, np.float32), np.asarray(b, np.float32))
+
+
+def test_bfloat16_gelu_is_float32_gelu_rounded_once():
+    """bf16 GELU (lax.erf in float32, one rounding) is torch's exact GELU of the bf16 input to
+    within one bf16 rounding, including the tails; float32 keeps Flax's exact form."""
+    x = jnp.concatenate([jnp.linspace(-12.0, 12.0, 4001), jnp.array([-40.0, 0.0, 40.0])])
+    xb = x.astype(jnp.bfloat16)
+    want = np.asarray(jax.nn.gelu(xb.astype(jnp.float32), approximate=False), np.float64)
+    got = layers.gelu(xb)
+    assert got.dtype == jnp.bfloat16
+    # One bf16 rounding of the exact value: |err| <= 2^-8 relative. Below x ~ -5, 1 + erf
+    # cancels to 0 in float32 (as in torch's kernel, the same formula): |gelu| < 5e-7 there.
+    err = np.abs(np.asarray(got, np.float64) - want)
+    assert (err <= 2.0**-8 * np.abs(want) + 5e-7).all(), float(err.max())
+    # jax.nn.gelu on bf16 rounds after every op: measurably further off the exact value.
+    naive = np.abs(np.asarray(jax.nn.gelu(xb, approximate=False), np.float64) - want)
+    assert naive.max() > err.max()
+    xf = jnp.linspace(-6.0, 6.0, 101)
+    np.testing.assert_array_equal(layers.gelu(xf), jax.nn.gelu(xf, approximate=False))

@@ -239,12 +239,23 @@ class LayerNorm(ParamsWithoutRetrace, nn.Module):
         return y.astype(jnp.result_type(x, scale, bias))
 
 
+_SQRT_HALF = 0.7071067811865476
+
+
 def gelu(x: jax.Array) -> jax.Array:
     """Exact (erf) GELU, as torch.nn.GELU(); Flax's default is the tanh approximation."""
-    # Not torch's own formula x/2 (1 + erf(x / sqrt 2)), which made the tiny train step ~6 %
-    # faster on XLA:CPU: with it the README's main job ended at held-out ARel_C 0.1718 and
-    # 0.1745 (seeds 0, 1), against 0.1661 +- 0.0028 over three seeds of this form (README,
-    # "The tiny training loop").
+    if x.dtype == jnp.bfloat16:
+        # bf16 mode (a bf16 matmul output): in float32 and rounded once, with torch's
+        # formula, as torch computes GELU of a bf16 tensor. jax.nn.gelu on bf16 rounds after
+        # every op, and its erfc form evaluates two rational approximations and an exp per
+        # element: on a 2-core Zen 5, 3.0 ms against 1.4 ms for the ViT-S MLP's 1453x1536,
+        # 19.2 against 7.8 ms for the decoder's 132x176x512 (one-off timings).
+        xf = x.astype(jnp.float32)
+        return (0.5 * xf * (1.0 + lax.erf(xf * _SQRT_HALF))).astype(jnp.bfloat16)
+    # Float32 keeps Flax's form, not x/2 (1 + erf(x / sqrt 2)), which made the tiny train
+    # step ~6 % faster on XLA:CPU: with it the README's main job ended at held-out ARel_C
+    # 0.1718 and 0.1745 (seeds 0, 1), against 0.1661 +- 0.0028 over three seeds of this form
+    # (README, "The tiny training loop").
     return nn.gelu(x, approximate=False)
 
 
