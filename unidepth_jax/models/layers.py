@@ -606,7 +606,10 @@ class ConvUpsample(nn.Module):
         for i in range(2):
             x = block(self.expansion, eps=self.eps, policy=policy, name=f"convs_{i}")(x)
         x = policy.conv(c // 2, (1, 1), name="up_0")(x)
-        x = geometry.upsample2x_align_corners(x, banded=policy.banded)
+        # In float32 and rounded once (as torch resamples a bf16 tensor): on bf16 operands
+        # XLA rounds after every tap's multiply and add, ~20 converts per element.
+        up = geometry.upsample2x_align_corners(x.astype(jnp.float32), banded=policy.banded)
+        x = up.astype(x.dtype)
         return policy.conv(c // 2, (3, 3), padding=((1, 1), (1, 1)), name="up_2")(x)
 
 
