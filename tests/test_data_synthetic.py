@@ -39,6 +39,31 @@ def test_random_access_source_interface():
         SyntheticScenes("forest")
 
 
+def test_cache_renders_each_sample_once_and_returns_what_rendering_returns():
+    plain = SyntheticScenes("mixed", num_samples=4, image_size=SIZE, spheres=2)
+    cached = SyntheticScenes("mixed", num_samples=4, image_size=SIZE, spheres=2, cache=True)
+    for i in (0, 3, 0, 3):
+        x, y = plain[i], cached[i]
+        assert x.keys() == y.keys()
+        for k in x:
+            np.testing.assert_array_equal(x[k], y[k])
+    assert sorted(cached._cache) == [0, 3]  # the second reads came from memory
+    # What a reader does to its sample (augmentation in place) never reaches the cache.
+    y = cached[3]
+    y["rgb"][:] = 0
+    y["depth"][:] = -1.0
+    np.testing.assert_array_equal(cached[3]["rgb"], plain[3]["rgb"])
+    np.testing.assert_array_equal(cached[3]["depth"], plain[3]["depth"])
+    with pytest.raises(ValueError, match="cache must be True or False"):
+        SyntheticScenes("indoor", cache="yes")
+    from unidepth_jax.data.config import dataset_entry, default_data_config, validate_data_config
+
+    c = default_data_config()
+    c.datasets = [dataset_entry("synthetic", cache=1)]
+    with pytest.raises(ValueError, match=r"datasets\[0\]\.cache"):
+        validate_data_config(c)
+
+
 def test_cameras_span_the_fov_and_principal_point_ranges():
     ds = SyntheticScenes("mixed", num_samples=40, image_size=SIZE)
     fovs, offsets = [], []

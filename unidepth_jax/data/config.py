@@ -33,6 +33,9 @@ _ENTRY_DEFAULTS: dict[str, dict[str, Any]] = {
         # Balls per scene resting on the floor / road (0: none, the default scenes): their
         # images elongate with the angle off the axis, a direct field-of-view cue.
         spheres=0,
+        # Keep rendered samples in memory (~100 KB each at 96x128): for a num_samples small
+        # enough to be drawn several times in a run, each scene is rendered once.
+        cache=False,
     ),
     "folder": dict(
         path="",
@@ -238,6 +241,8 @@ def validate_data_config(config: Any, where: str = "config.data") -> None:
                     _check_spheres(e.get("spheres", 0))
                 except ValueError as err:
                     raise ValueError(f"{w}.{err}") from None
+                if not isinstance(e.get("cache", False), bool):
+                    raise ValueError(f"{w}.cache must be True or False, got {e['cache']!r}")
     s = config["shape"]
     if s["mode"] not in ("continuous", "buckets", "fixed"):
         raise ValueError(

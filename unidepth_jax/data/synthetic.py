@@ -24,6 +24,10 @@ of the lower half of the view where nothing blocks them (0, the default, renders
 as before): a ball's image elongates by 1 / cos of its angle off the optical axis, a direct
 field-of-view cue (docs/camera_learning.md section 11).
 
+`cache=True` keeps every rendered sample in memory (about 100 KB at 96x128) and returns copies
+of it: a finite dataset drawn for several epochs renders each scene once, the same samples as
+without it (`configs/small.py`, docs/camera_learning.md section 19).
+
 `SyntheticSequence` films one scene from a camera moving along a path (walking through the
 room, driving along the street) with one fixed K: sequences for the shared-camera benchmark.
 """
@@ -172,6 +176,7 @@ class SyntheticScenes:
         name: str | None = None,
         oblique_deg: tuple[float, float] | None = None,
         spheres: int = 0,
+        cache: bool = False,
     ) -> None:
         if scene not in SCENES + ("mixed",):
             raise ValueError(f"synthetic scene must be one of {SCENES + ('mixed',)}, not {scene!r}")
@@ -190,6 +195,10 @@ class SyntheticScenes:
         self.min_depth = float(min_depth)
         self.max_depth = float(max_depth if max_depth is not None else self.max_range)
         self.name = name or f"synthetic_{scene}"
+        if not isinstance(cache, (bool, np.bool_)):
+            raise ValueError(f"cache must be True or False, got {cache!r}")
+        # Filled per process: Grain workers each get their own (empty) copy.
+        self._cache: dict[int, dict[str, Any]] | None = {} if cache else None
 
     def __len__(self) -> int:
         return self.num_samples
@@ -204,6 +213,15 @@ class SyntheticScenes:
         index = int(index)
         if not 0 <= index < self.num_samples:
             raise IndexError(f"{self!r} has no sample {index}")
+        if self._cache is None:
+            return self._render_sample(index)
+        sample = self._cache.get(index)
+        if sample is None:
+            sample = self._cache[index] = self._render_sample(index)
+        # Copies, so that nothing downstream can change what a later epoch reads.
+        return {k: v.copy() if isinstance(v, np.ndarray) else v for k, v in sample.items()}
+
+    def _render_sample(self, index: int) -> dict[str, Any]:
         rng = np.random.default_rng([_STREAM, self.seed, _SPLITS[self.split], index])
         kind = self.scene if self.scene != "mixed" else SCENES[int(rng.integers(2))]
         h, w = self.image_size
