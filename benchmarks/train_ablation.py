@@ -14,8 +14,8 @@ Prints held-out SI_log, delta1, ARel, camera ARel and the best constant camera's
 spread), throughput and peak RSS, and writes OUT/curves.png (training loss and held-out
 metrics against steps, seed means).
 
-A grid too long for one sitting (the 9000-step budget of configs/small.py: ~27 min a run
-alone on 2 cores) is built up run by run: `--record DIR` copies each finished run's
+A grid too long for one sitting (the 9000-step budget configs/small.py had until 2026-12-25:
+~27 min a run alone on 2 cores) is built up run by run: `--record DIR` copies each finished run's
 held-out evals, loss curve and wall time (kilobytes, no checkpoints) to DIR/VARIANT/seed_S,
 and `--summary_only --out DIR` summarises whatever seeds DIR holds, the seed count per row:
 

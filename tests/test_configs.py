@@ -133,13 +133,25 @@ def _experiment(name):
 
 
 def test_small_is_tiny_trained_longer():
-    """configs/small.py changes the schedule only: same network, scenes and held-out set."""
+    """configs/small.py changes the schedule and how many scenes it caches, nothing else:
+    same network, scene kinds and held-out set."""
     tiny, small = _experiment("tiny"), _experiment("small")
     assert small.total_steps > 4 * tiny.total_steps
     assert small.model.to_dict() == tiny.model.to_dict()
-    assert small.data.to_dict() == tiny.data.to_dict()
     assert small.optimizer.to_dict() == tiny.optimizer.to_dict()
     assert small.loss.to_dict() == tiny.loss.to_dict()
+
+    def without(entries, *keys):
+        return [{k: v for k, v in dict(e).items() if k not in keys} for e in entries]
+
+    s, t = small.data.to_dict(), tiny.data.to_dict()
+    assert without(s.pop("eval_datasets"), "cache") == without(t.pop("eval_datasets"), "cache")
+    train_s, train_t = s.pop("datasets"), t.pop("datasets")
+    assert without(train_s, "cache", "num_samples") == without(train_t, "cache", "num_samples")
+    assert s == t
+    # The cache pays only if the run draws each scene several times.
+    drawn = small.total_steps * small.data.global_batch_size
+    assert all(e["cache"] and 3 * e["num_samples"] * len(train_s) <= drawn for e in train_s)
 
 
 @pytest.mark.parametrize("name", ["vit_s", "vit_b", "vit_l", "convnext_l"])
