@@ -17,7 +17,7 @@ from unidepth_jax.config import load_experiment
 
 
 def get_config() -> ml_collections.ConfigDict:
-    """configs/tiny.py with 12000 steps on 10000 cached scenes (21-23 min alone, 2 Zen 5 cores)."""
+    """configs/tiny.py with 12000 steps on 10000 cached scenes (21-23 min alone on 2 cores)."""
     config = load_experiment(Path(__file__).with_name("tiny.py"))
     config.total_steps = 12000
     config.eval_every = 3000
