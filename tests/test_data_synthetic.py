@@ -42,12 +42,15 @@ def test_random_access_source_interface():
 def test_cache_renders_each_sample_once_and_returns_what_rendering_returns():
     plain = SyntheticScenes("mixed", num_samples=4, image_size=SIZE, spheres=2)
     cached = SyntheticScenes("mixed", num_samples=4, image_size=SIZE, spheres=2, cache=True)
+    rendered = []
+    render = cached._render_sample
+    cached._render_sample = lambda i: rendered.append(i) or render(i)
     for i in (0, 3, 0, 3):
         x, y = plain[i], cached[i]
         assert x.keys() == y.keys()
         for k in x:
             np.testing.assert_array_equal(x[k], y[k])
-    assert sorted(cached._cache) == [0, 3]  # the second reads came from memory
+    assert rendered == [0, 3]  # the second reads came from memory
     # What a reader does to its sample (augmentation in place) never reaches the cache.
     y = cached[3]
     y["rgb"][:] = 0
