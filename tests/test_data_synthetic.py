@@ -221,6 +221,81 @@ def test_spheres_rest_on_the_floor_and_leave_the_rest_of_the_scene_unchanged():
         validate_data_config(c)
 
 
+def test_sphere_radius_makes_balls_of_that_size_from_the_same_stream():
+    """`sphere_radius=r`: every ball r metres, placed as if the default radius draw had been
+    made and then replaced by r; (lo, hi): drawn in that range. The camera and the scene
+    behind the balls are the default ones, and the default radii are unchanged."""
+    from unidepth_jax.data import synthetic
+
+    class DrawThenReplace:  # the default stream, each radius draw replaced by `r`
+        def __init__(self, rng, bounds, r):
+            self.rng, self.bounds, self.r = rng, bounds, r
+
+        def uniform(self, lo=0.0, hi=1.0):
+            x = self.rng.uniform(lo, hi)
+            return self.r if (lo, hi) == self.bounds else x
+
+        def __getattr__(self, name):
+            return getattr(self.rng, name)
+
+    hw = (96, 128)
+    for build, kind in ((synthetic._build_room, "indoor"), (synthetic._build_street, "outdoor")):
+        balls = {}
+        for radius in (None, (0.3, 0.3), (0.2, 0.25), "replaced"):
+            rng = np.random.default_rng([11, 0])
+            K = synthetic._random_intrinsics(rng, *hw, (40.0, 110.0))
+            sc, R, origin = build(rng)
+            srng = np.random.default_rng(3)
+            if radius == "replaced":
+                srng, radius = DrawThenReplace(srng, synthetic._SPHERE_RADIUS[kind], 0.3), None
+                key = "replaced"
+            else:
+                key = radius
+            synthetic._add_spheres(sc, srng, K, R, origin, hw, 6, radius)
+            assert len(sc.spheres) >= 3, key
+            balls[key] = sc.spheres
+            for c, r, _ in sc.spheres:
+                assert abs(c[1] - r) < 1e-9  # resting on the floor / road
+        radii = {k: np.array([r for _, r, _ in v]) for k, v in balls.items()}
+        lo, hi = synthetic._SPHERE_RADIUS[kind]
+        assert lo <= radii[None].min() and radii[None].max() <= hi
+        assert np.ptp(radii[None]) > 0.05  # the default sizes vary
+        assert (radii[(0.3, 0.3)] == 0.3).all()
+        assert (radii[(0.2, 0.25)] >= 0.2).all() and (radii[(0.2, 0.25)] <= 0.25).all()
+        assert len(balls["replaced"]) == len(balls[(0.3, 0.3)])
+        for (c1, r1, _), (c2, r2, _) in zip(balls["replaced"], balls[(0.3, 0.3)]):
+            np.testing.assert_array_equal(c1, c2)
+            assert r1 == r2
+
+    bare = SyntheticScenes("mixed", num_samples=3, image_size=SIZE)
+    plain = SyntheticScenes("mixed", num_samples=3, image_size=SIZE, spheres=6)
+    one = SyntheticScenes("mixed", num_samples=3, image_size=SIZE, spheres=6, sphere_radius=0.5)
+    for i in range(3):
+        z, a, b = bare[i], plain[i], one[i]
+        np.testing.assert_array_equal(a["K"], b["K"])
+        assert not np.array_equal(a["depth"], b["depth"])  # other balls
+        behind = (a["depth"] == z["depth"]) & (b["depth"] == z["depth"])
+        assert behind.mean() > 0.4
+        np.testing.assert_array_equal(a["rgb"][behind], b["rgb"][behind])
+    given = SyntheticScenes(
+        "indoor", num_samples=2, image_size=SIZE, spheres=6, sphere_radius=(0.12, 0.4)
+    )
+    default = SyntheticScenes("indoor", num_samples=2, image_size=SIZE, spheres=6)
+    for i in range(2):  # the default range, given explicitly, is the default
+        np.testing.assert_array_equal(default[i]["rgb"], given[i]["rgb"])
+    for bad in (0.0, -1.0, 3.0, (0.4, 0.2), "big", True, (0.1, 0.2, 0.3)):
+        with pytest.raises(ValueError, match="sphere_radius must be"):
+            SyntheticScenes("indoor", spheres=2, sphere_radius=bad)
+    from unidepth_jax.data.config import dataset_entry, default_data_config, validate_data_config
+
+    c = default_data_config()
+    c.datasets = [dataset_entry("synthetic", spheres=2, sphere_radius=(0.5, 0.1))]
+    with pytest.raises(ValueError, match=r"datasets\[0\]\.sphere_radius"):
+        validate_data_config(c)
+    c.datasets = [dataset_entry("synthetic", spheres=2, sphere_radius=0.26)]
+    validate_data_config(c)
+
+
 def _hash_uint64_reference(ix, iy, seed):
     """The lattice hash written with uint64 products masked to 32 bits: what every scene and
     every number in docs/ was rendered with."""

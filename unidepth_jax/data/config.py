@@ -33,6 +33,9 @@ _ENTRY_DEFAULTS: dict[str, dict[str, Any]] = {
         # Balls per scene resting on the floor / road (0: none, the default scenes): their
         # images elongate with the angle off the axis, a direct field-of-view cue.
         spheres=0,
+        # Every ball's radius in metres, or a (lo, hi) range; None: 0.12-0.4 m indoors and
+        # 0.3-0.8 m outdoors. One size shows each view's scale (docs/camera_learning.md §20).
+        sphere_radius=None,
         # Keep rendered samples in memory (~100 KB each at 96x128): for a num_samples small
         # enough to be drawn several times in a run, each scene is rendered once.
         cache=False,
@@ -234,15 +237,20 @@ def validate_data_config(config: Any, where: str = "config.data") -> None:
             if e["kind"] == "synthetic":
                 check_number(e, "num_samples", w, 1, integer=True)
                 _shape_list([e["image_size"]], f"{w}.image_size")
-                from unidepth_jax.data.synthetic import _check_oblique, _check_spheres
+                from unidepth_jax.data.synthetic import (
+                    _check_cache,
+                    _check_oblique,
+                    _check_sphere_radius,
+                    _check_spheres,
+                )
 
                 try:
                     _check_oblique(e.get("oblique_deg"))
                     _check_spheres(e.get("spheres", 0))
+                    _check_sphere_radius(e.get("sphere_radius"))
+                    _check_cache(e.get("cache", False))
                 except ValueError as err:
                     raise ValueError(f"{w}.{err}") from None
-                if not isinstance(e.get("cache", False), bool):
-                    raise ValueError(f"{w}.cache must be True or False, got {e['cache']!r}")
     s = config["shape"]
     if s["mode"] not in ("continuous", "buckets", "fixed"):
         raise ValueError(

@@ -103,6 +103,7 @@ def build_source(entry: Mapping[str, Any], seed: int = 0) -> Any:
             name=entry["name"],
             oblique_deg=entry.get("oblique_deg"),
             spheres=entry.get("spheres", 0),
+            sphere_radius=entry.get("sphere_radius"),
             cache=entry.get("cache", False),
         )
     if kind == "folder":

@@ -22,7 +22,11 @@ and surfaces beyond `max_range` (80 m outdoors, like a lidar's reach).
 `spheres=n` adds up to n balls resting on the floor or the road, placed under random pixels
 of the lower half of the view where nothing blocks them (0, the default, renders the scenes
 as before): a ball's image elongates by 1 / cos of its angle off the optical axis, a direct
-field-of-view cue (docs/camera_learning.md section 11).
+field-of-view cue (docs/camera_learning.md section 11). Their radii are drawn in 0.12-0.4 m
+indoors and 0.3-0.8 m outdoors; `sphere_radius=r` makes every ball r metres (or a (lo, hi)
+range), so that a ball's image size and the row it rests on also show the view's scale and
+camera height (section 20). The radius draw is made either way, so everything else in each
+scene stays as with the default radii.
 
 `cache=True` keeps every rendered sample in memory (about 100 KB at 96x128) and returns copies
 of it: a finite dataset drawn for several epochs renders each scene once, the same samples as
@@ -177,6 +181,7 @@ class SyntheticScenes:
         oblique_deg: tuple[float, float] | None = None,
         spheres: int = 0,
         cache: bool = False,
+        sphere_radius: float | tuple[float, float] | None = None,
     ) -> None:
         if scene not in SCENES + ("mixed",):
             raise ValueError(f"synthetic scene must be one of {SCENES + ('mixed',)}, not {scene!r}")
@@ -190,15 +195,14 @@ class SyntheticScenes:
         self.hfov_deg = tuple(float(x) for x in hfov_deg)
         self.oblique_deg = _check_oblique(oblique_deg)
         self.spheres = _check_spheres(spheres)
+        self.sphere_radius = _check_sphere_radius(sphere_radius)
         default_range = 20.0 if scene == "indoor" else 80.0
         self.max_range = float(max_range if max_range is not None else default_range)
         self.min_depth = float(min_depth)
         self.max_depth = float(max_depth if max_depth is not None else self.max_range)
         self.name = name or f"synthetic_{scene}"
-        if not isinstance(cache, (bool, np.bool_)):
-            raise ValueError(f"cache must be True or False, got {cache!r}")
         # Filled per process: Grain workers each get their own (empty) copy.
-        self._cache: dict[int, dict[str, Any]] | None = {} if cache else None
+        self._cache: dict[int, dict[str, Any]] | None = {} if _check_cache(cache) else None
 
     def __len__(self) -> int:
         return self.num_samples
@@ -233,7 +237,8 @@ class SyntheticScenes:
         if self.spheres:
             # Its own stream: the rest of the scene is drawn exactly as without balls.
             srng = np.random.default_rng([_SPHERE_STREAM, self.seed, _SPLITS[self.split], index])
-            _add_spheres(scene, srng, K, R, origin, (h, w), self.spheres)
+            radius = self.sphere_radius or _SPHERE_RADIUS[kind]
+            _add_spheres(scene, srng, K, R, origin, (h, w), self.spheres, radius)
         noise_seed = int(rng.integers(1 << 30))
         rgb, depth = _render(scene, K, R, origin, (h, w), self.max_range, noise_seed)
         rgb = rgb + rng.normal(0.0, 1.5 / 255.0, rgb.shape)
@@ -384,8 +389,52 @@ def _check_spheres(spheres) -> int:
     return int(spheres)
 
 
-def _add_spheres(sc: _Scene, rng, K, R, origin, shape: tuple[int, int], n: int) -> None:
+def _check_cache(cache) -> bool:
+    """Validate `cache`: True or False."""
+    if not isinstance(cache, (bool, np.bool_)):
+        raise ValueError(f"cache must be True or False, got {cache!r}")
+    return bool(cache)
+
+
+def _check_sphere_radius(radius) -> tuple[float, float] | None:
+    """Validate `sphere_radius`: None, r metres, or (lo, hi) with 0.05 <= lo <= hi <= 2."""
+    if radius is None:
+        return None
+    if isinstance(radius, bool):
+        lo = hi = math.nan
+    elif isinstance(radius, (int, float, np.integer, np.floating)):
+        lo = hi = float(radius)
+    else:
+        try:
+            lo, hi = (float(x) for x in radius)
+        except (TypeError, ValueError):
+            lo = hi = math.nan  # neither a number nor a pair: refused below
+    if not 0.05 <= lo <= hi <= 2.0:
+        raise ValueError(
+            f"sphere_radius must be None, r metres or (lo, hi) with 0.05 <= lo <= hi <= 2, "
+            f"got {radius!r}"
+        )
+    return lo, hi
+
+
+# Default ball radii in metres, (lo, hi) by scene kind.
+_SPHERE_RADIUS = {"indoor": (0.12, 0.4), "outdoor": (0.3, 0.8)}
+
+
+def _add_spheres(
+    sc: _Scene,
+    rng,
+    K,
+    R,
+    origin,
+    shape: tuple[int, int],
+    n: int,
+    radius: tuple[float, float] | None = None,
+) -> None:
     """Up to `n` balls resting on the floor or road, placed under pixels drawn across the view.
+
+    `radius`: (lo, hi) metres each ball's radius is drawn in (default: by scene kind); lo ==
+    hi gives balls of one size from the same random stream.
 
     A ball's image is an ellipse whose elongation is 1 / cos of its angle off the optical
     axis, so balls towards the image edges show the field of view directly.
@@ -395,7 +444,8 @@ def _add_spheres(sc: _Scene, rng, K, R, origin, shape: tuple[int, int], n: int) 
     for _ in range(10 * n):
         if len(sc.spheres) >= n:
             break
-        r = rng.uniform(0.12, 0.4) if indoor else rng.uniform(0.3, 0.8)
+        lo, hi = radius or _SPHERE_RADIUS["indoor" if indoor else "outdoor"]
+        r = rng.uniform(lo, hi)  # drawn even for lo == hi: the stream stays as by default
         u, v = rng.uniform(0.0, w), rng.uniform(0.45 * h, h)
         ray = _rotate(np.array([[(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], 1.0]]), R)[0]
         if ray[1] > -1e-3 or origin[1] <= r + 0.05:
