@@ -237,8 +237,7 @@ class SyntheticScenes:
         if self.spheres:
             # Its own stream: the rest of the scene is drawn exactly as without balls.
             srng = np.random.default_rng([_SPHERE_STREAM, self.seed, _SPLITS[self.split], index])
-            radius = self.sphere_radius or _SPHERE_RADIUS[kind]
-            _add_spheres(scene, srng, K, R, origin, (h, w), self.spheres, radius)
+            _add_spheres(scene, srng, K, R, origin, (h, w), self.spheres, self.sphere_radius)
         noise_seed = int(rng.integers(1 << 30))
         rgb, depth = _render(scene, K, R, origin, (h, w), self.max_range, noise_seed)
         rgb = rgb + rng.normal(0.0, 1.5 / 255.0, rgb.shape)
@@ -441,10 +440,10 @@ def _add_spheres(
     """
     h, w = shape
     indoor = sc.room is not None
+    lo, hi = radius or _SPHERE_RADIUS["indoor" if indoor else "outdoor"]
     for _ in range(10 * n):
         if len(sc.spheres) >= n:
             break
-        lo, hi = radius or _SPHERE_RADIUS["indoor" if indoor else "outdoor"]
         r = rng.uniform(lo, hi)  # drawn even for lo == hi: the stream stays as by default
         u, v = rng.uniform(0.0, w), rng.uniform(0.45 * h, h)
         ray = _rotate(np.array([[(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], 1.0]]), R)[0]
