@@ -7,11 +7,13 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from conftest import fixture_path
 from flax import traverse_util
 
 from unidepth_jax import keymap
+from unidepth_jax.config import load_experiment
 from unidepth_jax.train import optim
 
 ROOT = Path(__file__).parent.parent
@@ -123,3 +125,41 @@ def test_ema_follows_official_schedule():
     assert [lags[s] for s in range(0, 50, 10)] == [0.0] * 5
     assert lags[41] > 0.0 and lags[50] > 0.0
     assert lags[110] > 1.0
+
+
+def test_grad_norm_kinds_agree_and_clip_as_optax(tiny_a):
+    """Both ways of summing the global norm give optax's value (the CPU one as a single
+    reduction over the small leaves), clipping by either equals optax's clip, and the
+    optimiser of the CPU family steps as the GPU/TPU one."""
+    _, params = tiny_a
+    rng = np.random.default_rng(0)
+    grads = jax.tree.map(lambda p: jnp.asarray(rng.normal(size=p.shape), p.dtype), params)
+    want = float(optax.tree.norm(grads))
+    leaves = jax.tree.leaves(grads)
+    big = sum(x.size >= optim._CONCAT_BELOW for x in leaves)
+    assert 0 < big < len(leaves) // 10  # the tiny model has both kinds of leaf
+    for kind, reductions in (("per_leaf", (len(leaves), 0)), ("concat_small", (big, 1))):
+        norm = jax.jit(lambda g, k=kind: optim.global_norm(g, k))
+        assert float(norm(grads)) == pytest.approx(want, rel=1e-6), kind
+        hlo = norm.lower(grads).as_text()
+        sums = (hlo.count("stablehlo.reduce"), hlo.count("stablehlo.dot_general"))
+        assert sums == reductions, kind
+        for max_norm in (want / 3, want * 3):  # clipped, and left as it is
+            ref, _ = optax.clip_by_global_norm(max_norm).update(grads, optax.EmptyState())
+            tx = optim.clip_by_global_norm(max_norm, kind)
+            got, state = jax.jit(tx.update)(grads, tx.init(params))
+            assert state == optax.EmptyState()
+            for g, r in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+                np.testing.assert_allclose(g, r, rtol=2e-6, atol=1e-9, err_msg=kind)
+    assert optim.grad_norm_kind("auto", "cpu") == optim.grad_norm_kind("cpu") == "concat_small"
+    assert optim.grad_norm_kind("auto", "cuda") == optim.grad_norm_kind("tpu") == "per_leaf"
+    with pytest.raises(ValueError, match="global-norm kind 'sum'"):
+        optim.global_norm(grads, "sum")
+    # One AdamW update, clipped, with each family's optimiser.
+    o = {**dict(load_experiment(ROOT / "configs" / "tiny.py").optimizer), "clip_norm": want / 3}
+    upd = {}
+    for kernels in ("cpu", "gpu"):
+        tx = optim.make_optimizer(o, params, 100, kernels)
+        upd[kernels], _ = jax.jit(tx.update)(grads, tx.init(params), params)
+    for a, b in zip(jax.tree.leaves(upd["cpu"]), jax.tree.leaves(upd["gpu"])):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-12)

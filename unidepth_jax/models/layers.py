@@ -138,16 +138,22 @@ class Policy:
         return fn
 
 
-def policy_for(cfg: Any, backend: str | None = None) -> Policy:
-    """The Policy of a ModelConfig; `kernels="auto"` picks the family of `backend` (default:
-    the default JAX backend, read at trace time)."""
-    family = cfg.kernels
+def kernel_family(kernels: str, backend: str | None = None) -> str:
+    """The key of KERNEL_FAMILIES that `kernels` (a ModelConfig.kernels value) names;
+    "auto": the family of `backend` (default: the default JAX backend)."""
+    family = kernels
     if family == "auto":
         family = backend or jax.default_backend()
         family = family if family in KERNEL_FAMILIES else "gpu" if family == "cuda" else "cpu"
     if family not in KERNEL_FAMILIES:
-        raise ValueError(f"kernels must be one of {KERNEL_CHOICES}, got {cfg.kernels!r}")
-    kinds = dict(KERNEL_FAMILIES[family])
+        raise ValueError(f"kernels must be one of {KERNEL_CHOICES}, got {kernels!r}")
+    return family
+
+
+def policy_for(cfg: Any, backend: str | None = None) -> Policy:
+    """The Policy of a ModelConfig; `kernels="auto"` picks the family of `backend` (default:
+    the default JAX backend, read at trace time)."""
+    kinds = dict(KERNEL_FAMILIES[kernel_family(cfg.kernels, backend)])
     if kinds["attention"] == "cudnn" and cfg.matmul_dtype != "bfloat16":
         kinds["attention"] = "xla"  # cuDNN's flash attention has no float32 kernel
     return Policy(

@@ -32,6 +32,8 @@ import jax.numpy as jnp
 import optax
 from flax import traverse_util
 
+from unidepth_jax.models.layers import kernel_family
+
 VARIANTS = ("official", "textbook")
 
 
@@ -231,16 +233,73 @@ def scale_by_groups(labels: Any, hp: Hyperparams) -> optax.GradientTransformatio
     return optax.GradientTransformation(init_fn, update_fn)
 
 
+# How a global gradient norm is summed, per kernel family (ModelConfig.kernels, see
+# unidepth_jax/models/layers.py). XLA:CPU compiles one kernel per leaf reduction (two, with
+# the squaring) and a train step takes two such norms (the non-finite guard's and the
+# clipping's), so "concat_small" sums every leaf below `_CONCAT_BELOW` elements as one
+# concatenated vector: the tiny train step (343 leaves, 2 of them larger) compiles ~3 s faster
+# of ~22 s, and the copy is bounded by the small leaves (3 MB there). On GPU/TPU "per_leaf"
+# (optax's): each leaf is reduced where its FSDP shard lives, nothing is copied.
+GRAD_NORMS = {"cpu": "concat_small", "gpu": "per_leaf", "tpu": "per_leaf"}
+_CONCAT_BELOW = 1 << 16
+
+
+def grad_norm_kind(kernels: str = "auto", backend: str | None = None) -> str:
+    """The global-norm method of the kernel family that `kernels` names on `backend`."""
+    return GRAD_NORMS[kernel_family(kernels, backend)]
+
+
+def global_norm(tree: Any, kind: str = "per_leaf") -> jax.Array:
+    """sqrt of the sum of squares of every element of `tree`, summed as `kind` says."""
+    leaves = jax.tree.leaves(tree)
+    if kind == "per_leaf":
+        return optax.tree.norm(leaves)
+    if kind != "concat_small":
+        kinds = sorted(set(GRAD_NORMS.values()))
+        raise ValueError(f"unknown global-norm kind {kind!r}: use one of {kinds}")
+    small = [jnp.ravel(x) for x in leaves if x.size < _CONCAT_BELOW]
+    total = jnp.zeros((), jnp.float32)
+    if small:
+        v = jnp.concatenate(small)
+        total = total + jnp.vdot(v, v)
+    for x in leaves:
+        if x.size >= _CONCAT_BELOW:
+            total = total + jnp.sum(jnp.square(x))
+    return jnp.sqrt(total)
+
+
+def clip_by_global_norm(max_norm: float, kind: str = "per_leaf") -> optax.GradientTransformation:
+    """optax.clip_by_global_norm with the norm summed as `kind` says (same state: EmptyState,
+    so checkpoints do not depend on the kind)."""
+
+    def update_fn(updates, state, params=None):
+        del params
+        g_norm = global_norm(updates, kind)
+        trigger = g_norm < max_norm
+        # As optax: the unused branch divides by 1, keeping it (and its VJP) finite.
+        g_norm = jnp.where(trigger, 1.0, g_norm)
+
+        def clip(t):
+            return jax.lax.select(trigger, t, (t / g_norm.astype(t.dtype)) * max_norm)
+
+        return jax.tree.map(clip, updates), state
+
+    return optax.GradientTransformation(lambda p: optax.EmptyState(), update_fn)
+
+
 def make_optimizer(
-    opt_config: Mapping[str, Any], params: Mapping, total_steps: int
+    opt_config: Mapping[str, Any], params: Mapping, total_steps: int, kernels: str = "auto"
 ) -> optax.GradientTransformation:
     """Zero frozen grads -> global-norm clip -> Adam moments (scheduled beta1) -> per-group
-    decoupled weight decay and learning rate: AdamW per parameter group as one transform."""
+    decoupled weight decay and learning rate: AdamW per parameter group as one transform.
+
+    `kernels` (ModelConfig.kernels) picks how the clipping norm is summed (`GRAD_NORMS`).
+    """
     labels = param_labels(params)
     hp = hyperparams(opt_config, total_steps, is_dinov2(params))
     chain = [_zero_frozen(labels)]
     if opt_config["clip_norm"]:
-        chain.append(optax.clip_by_global_norm(opt_config["clip_norm"]))
+        chain.append(clip_by_global_norm(opt_config["clip_norm"], grad_norm_kind(kernels)))
     chain += [
         optax.inject_hyperparams(optax.scale_by_adam)(
             b1=hp.b1, b2=opt_config["b2"], eps=opt_config["eps"]

@@ -210,7 +210,7 @@ def train_step(
         (loss, terms, grads), _ = jax.lax.scan(body, zeros, _split_micro(batch, n_acc))
         loss, terms, grads = jax.tree.map(lambda x: x / n_acc, (loss, terms, grads))
 
-    gnorm = optax.global_norm(grads)
+    gnorm = optim.global_norm(grads, optim.grad_norm_kind(cfg.kernels))
     finite = jnp.isfinite(loss) & jnp.isfinite(gnorm)
 
     def apply(s: TrainState) -> TrainState:

@@ -180,7 +180,9 @@ def state_spec(config: Any, mesh: jax.sharding.Mesh) -> tuple[Any, TrainState, A
     cfg = ModelConfig.from_dict(config.model)
     rng = jax.random.PRNGKey(int(config.seed))
     abstract_params = jax.eval_shape(lambda: init_params(cfg, rng))
-    tx = optim.make_optimizer(config.optimizer, abstract_params, int(config.total_steps))
+    tx = optim.make_optimizer(
+        config.optimizer, abstract_params, int(config.total_steps), cfg.kernels
+    )
     abstract_state = jax.eval_shape(lambda p: init_state(p, tx, rng), abstract_params)
     return tx, abstract_state, sharding.tree_shardings(abstract_state, mesh)
 
