@@ -150,6 +150,8 @@ def test_grad_norm_kinds_agree_and_clip_as_optax(tiny_a):
             got, state = jax.jit(tx.update)(grads, tx.init(params))
             assert state == optax.EmptyState()
             for g, r in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+                if max_norm > want:  # below the threshold: the gradients pass untouched
+                    np.testing.assert_array_equal(g, r, err_msg=kind)
                 np.testing.assert_allclose(g, r, rtol=2e-6, atol=1e-9, err_msg=kind)
     assert optim.grad_norm_kind("auto", "cpu") == optim.grad_norm_kind("cpu") == "concat_small"
     assert optim.grad_norm_kind("auto", "cuda") == optim.grad_norm_kind("tpu") == "per_leaf"

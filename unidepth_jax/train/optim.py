@@ -269,20 +269,18 @@ def global_norm(tree: Any, kind: str = "per_leaf") -> jax.Array:
 
 
 def clip_by_global_norm(max_norm: float, kind: str = "per_leaf") -> optax.GradientTransformation:
-    """optax.clip_by_global_norm with the norm summed as `kind` says (same state: EmptyState,
-    so checkpoints do not depend on the kind)."""
+    """Global-norm clipping as optax's, the norm summed as `kind` says and the clip one product
+    per leaf (same state, EmptyState: checkpoints do not depend on the kind)."""
 
     def update_fn(updates, state, params=None):
         del params
         g_norm = global_norm(updates, kind)
+        # One scalar factor, exactly 1 below the threshold: a product, which XLA folds into
+        # both consumers of each clipped leaf (Adam's two moments), where optax's per-leaf
+        # division is computed once and stored, one more kernel per leaf.
         trigger = g_norm < max_norm
-        # As optax: the unused branch divides by 1, keeping it (and its VJP) finite.
-        g_norm = jnp.where(trigger, 1.0, g_norm)
-
-        def clip(t):
-            return jax.lax.select(trigger, t, (t / g_norm.astype(t.dtype)) * max_norm)
-
-        return jax.tree.map(clip, updates), state
+        scale = jnp.where(trigger, 1.0, max_norm / jnp.where(trigger, 1.0, g_norm))
+        return jax.tree.map(lambda t: t * scale.astype(t.dtype), updates), state
 
     return optax.GradientTransformation(lambda p: optax.EmptyState(), update_fn)
 
