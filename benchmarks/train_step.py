@@ -82,10 +82,17 @@ def main() -> None:
         mesh = sharding.make_mesh(config.mesh)
         step_fn, tx, abstract_state, shardings = memory.build_step(config, mesh)
         t0 = time.perf_counter()
-        compiled = step_fn.lower(abstract_state, memory.abstract_batch(images, hw)).compile()
-        compile_s = time.perf_counter() - t0
+        traced = step_fn.trace(abstract_state, memory.abstract_batch(images, hw))
+        t1 = time.perf_counter()
+        lowered = traced.lower()
+        t2 = time.perf_counter()
+        compiled = lowered.compile()
+        t3 = time.perf_counter()
         mem = memory.step_memory(compiled)
-        line = f"remat={remat:17s} scan={scan} compile {compile_s:6.1f} s | {mem.describe()}"
+        line = (
+            f"remat={remat:17s} scan={scan} compile {t3 - t0:6.1f} s (trace {t1 - t0:.2f}, "
+            f"lower {t2 - t1:.2f}, XLA {t3 - t2:.1f}) | {mem.describe()}"
+        )
         if not a.no_run:
             from unidepth_jax.config import ModelConfig
 
